@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from icil.envs.acrobot import AcrobotVectorEnv
+
 ActFn = Callable[[np.ndarray], np.ndarray]
 """Maps a batch of observations ``(n, d)`` to integer actions ``(n,)``."""
 
@@ -30,10 +32,51 @@ class RolloutResult:
     action_match: np.ndarray | None
 
 
+NATIVE_VECTOR_ENVS: dict[str, Callable[[int], gym.vector.VectorEnv]] = {"Acrobot-v1": AcrobotVectorEnv}
+"""Tasks gymnasium does not vectorize natively but icil does (same dynamics, same seeding)."""
+
+
 def make_vector_env(gym_id: str, num_envs: int) -> gym.vector.VectorEnv:
     """A vector environment of ``num_envs`` copies of ``gym_id``, natively vectorized if possible."""
+    if gym_id in NATIVE_VECTOR_ENVS:
+        return NATIVE_VECTOR_ENVS[gym_id](num_envs)
     mode = "vector_entry_point" if gym.spec(gym_id).vector_entry_point else "sync"
     return gym.make_vec(gym_id, num_envs=num_envs, vectorization_mode=mode)
+
+
+class _EpisodeBatch:
+    """``count`` episodes stepped together, one per sub-environment.
+
+    Vectorized tasks step every sub-environment (cheap); the others (Box2D) are separate
+    environments and only the running ones are stepped, so short episodes cost no more than
+    their length. Sub-environment ``i`` is seeded ``seed + i`` either way.
+    """
+
+    def __init__(self, gym_id: str, count: int):
+        vectorized = gym_id in NATIVE_VECTOR_ENVS or gym.spec(gym_id).vector_entry_point
+        self.vector_env = make_vector_env(gym_id, count) if vectorized else None
+        self.envs = [] if vectorized else [gym.make(gym_id) for _ in range(count)]
+
+    def reset(self, seed: int) -> np.ndarray:
+        if self.vector_env is not None:
+            return self.vector_env.reset(seed=seed)[0]
+        self.states = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)])
+        return self.states
+
+    def step(self, actions: np.ndarray, running: np.ndarray) -> tuple[np.ndarray, ...]:
+        """States, rewards, terminated, truncated; finished episodes stay as they were."""
+        if self.vector_env is not None:
+            return self.vector_env.step(actions)[:4]
+        rewards = np.zeros(len(self.envs))
+        terminated = np.zeros(len(self.envs), dtype=bool)
+        truncated = np.zeros(len(self.envs), dtype=bool)
+        for i in np.flatnonzero(running):
+            self.states[i], rewards[i], terminated[i], truncated[i], _ = self.envs[i].step(actions[i])
+        return self.states, rewards, terminated, truncated
+
+    def close(self) -> None:
+        for env in [self.vector_env] if self.vector_env is not None else self.envs:
+            env.close()
 
 
 def run_episodes(
@@ -73,9 +116,9 @@ def _run_batch(
     observe: ObserveFn | None,
     reference_act: ActFn | None,
 ) -> RolloutResult:
-    env = make_vector_env(gym_id, count)
+    batch = _EpisodeBatch(gym_id, count)
     try:
-        states, _ = env.reset(seed=seed)
+        states = batch.reset(seed)
         returns = np.zeros(count, dtype=np.float64)
         lengths = np.zeros(count, dtype=np.int64)
         matched = np.zeros(count, dtype=np.int64)
@@ -85,14 +128,14 @@ def _run_batch(
             actions = np.asarray(act(obs)).astype(np.int64)
             if reference_act is not None:
                 matched += running & (np.asarray(reference_act(states)) == actions)
-            states, rewards, terminated, truncated, _ = env.step(actions)
+            states, rewards, terminated, truncated = batch.step(actions, running)
             returns += np.where(running, rewards, 0.0)
             lengths += running
             # With next-step autoreset a finished sub-environment restarts on the following step;
             # masking keeps every sub-environment to exactly one episode.
             running &= ~(terminated | truncated)
     finally:
-        env.close()
+        batch.close()
     match = matched / np.maximum(lengths, 1) if reference_act is not None else None
     return RolloutResult(returns=returns, lengths=lengths, action_match=match)
 
