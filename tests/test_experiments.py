@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -114,6 +115,20 @@ def test_report_draws_every_figure(tmp_path):
         assert path.stat().st_size > (10_000 if path.suffix == ".png" else 200)
     report = (target / "figure3" / "cartpole" / "report.md").read_text()
     assert "| method |" in report and "ICIL" in report.upper()
+    # the ICIL-against-best-baseline rows, recomputed here from the table
+    rows = pd.read_csv(target / "figure3" / "cartpole" / "results.csv")
+    rows = rows[(rows["env"] == "test") & (rows["status"] == "ok")]
+    stats = rows.groupby(["n_traj", "method"])["normalized_return"].agg(["mean", "std", "count"])
+    stats["sem"] = stats["std"] / np.sqrt(stats["count"])
+    for n_traj in sorted(set(rows["n_traj"])):
+        baselines = stats.loc[n_traj].drop(index="icil")
+        best = baselines["mean"].idxmax()
+        icil, baseline = stats.loc[(n_traj, "icil")], baselines.loc[best]
+        expected = (
+            f"| {n_traj} | {best.upper()} | {baseline['mean']:.3f} ± {baseline['sem']:.3f} | "
+            f"{icil['mean']:.3f} ± {icil['sem']:.3f} | {icil['mean'] - baseline['mean']:+.3f} |"
+        )
+        assert expected in report
 
 
 def test_results_table_rejects_foreign_csv(tmp_path):

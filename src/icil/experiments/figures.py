@@ -185,9 +185,39 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path) -> s
     axis.legend(fontsize=7, ncol=2)
     _save(figure, path)
     number = "5" if experiment == "ablations" else "3"
+    comparison = _icil_against_best_baseline(table) if series == "method" else []
     if series == "method":
         table = table.assign(method=table["method"].map(_name))
-    return "\n".join([f"## Figure {number}: {suite}", "", *_markdown(table, series, "n_traj"), ""])
+    return "\n".join(
+        [f"## Figure {number}: {suite}", "", *_markdown(table, series, "n_traj"), "", *comparison]
+    )
+
+
+def _icil_against_best_baseline(table: pd.DataFrame) -> list[str]:
+    """ICIL against the baseline with the highest mean at each N, with the gap in standard errors."""
+    if "icil" not in set(table["method"]) or len(set(table["method"])) < 2:
+        return []
+    lines = [
+        "ICIL against the best baseline at each N (gap = ICIL - baseline, z = gap / combined s.e.):",
+        "",
+        "| N | best baseline | baseline | ICIL | gap | z |",
+        "|---|---|---|---|---|---|",
+    ]
+    for n_traj, part in table.groupby("n_traj", sort=True):
+        icil = part[part["method"] == "icil"]
+        baselines = part[part["method"] != "icil"]
+        if icil.empty or baselines.empty:
+            continue
+        icil_row = icil.iloc[0]
+        best = baselines.loc[baselines["mean"].idxmax()]
+        gap = icil_row["mean"] - best["mean"]
+        spread = float(np.hypot(icil_row["sem"], best["sem"]))
+        z = f"{gap / spread:+.1f}" if spread > 0 else "n/a"
+        lines.append(
+            f"| {n_traj} | {_name(best['method'])} | {best['mean']:.3f} ± {best['sem']:.3f} | "
+            f"{icil_row['mean']:.3f} ± {icil_row['sem']:.3f} | {gap:+.3f} | {z} |"
+        )
+    return [*lines, ""]
 
 
 def _method_order(methods: pd.Series) -> list[str]:
