@@ -403,15 +403,22 @@ def reproduce(
         console=console,
     ) as progress:
         task = progress.add_task(grid.experiment, total=None)
+        cell_seconds: list[float] = []
 
         def on_cell(cell, rows, done, total):
             progress.update(task, total=total, completed=done, description=cell.label())
-            if rows and rows[0]["status"] == "failed":
-                progress.console.print(f"[red]failed[/] {cell.label()}: {rows[0]['error'][:200]}")
+            if not rows:
+                return
+            cell_seconds.append(rows[0]["wall_s"])
+            # the same line in a log file, where the progress bar is not drawn
+            left = (total - done) * sum(cell_seconds) / len(cell_seconds) / 60
+            counts = f"[{done}/{total} cells, ~{left:.0f} min left]"
+            if rows[0]["status"] == "failed":
+                progress.console.print(f"[red]failed[/] {cell.label()}: {rows[0]['error'][:200]} {counts}")
             else:
                 test = [r["normalized_return"] for r in rows if r["env"] == "test"]
                 shown = f"test {sum(test) / len(test):.3f}" if test else ""
-                progress.console.print(f"{cell.label()}: {shown} ({rows[0]['wall_s']:.0f} s)")
+                progress.console.print(f"{cell.label()}: {shown} ({rows[0]['wall_s']:.0f} s) {counts}")
 
         tables = run_grid(
             grid, out, backend=backend, address=address, retry_failed=retry_failed, on_cell=on_cell
