@@ -6,7 +6,7 @@ import pytest
 
 from icil.envs.acrobot import AcrobotVectorEnv
 from icil.experts import load_expert
-from icil.rollout import run_episodes
+from icil.rollout import EpisodeGroup, run_episode_groups, run_episodes
 
 
 def test_vectorized_acrobot_follows_gymnasium_step_for_step():
@@ -57,3 +57,26 @@ def test_episodes_equal_gymnasium_sync_vector_env(task, gym_id):
     env.close()
     np.testing.assert_array_equal(result.lengths, lengths)
     np.testing.assert_allclose(result.returns, returns)
+
+
+def test_groups_in_lockstep_equal_each_group_run_alone():
+    expert = load_expert("acrobot")
+    shifts = [0.0, 0.3, -0.3]
+
+    def shifted(shift):
+        return lambda states: states + shift
+
+    def act(obs):  # (groups, n, d): the expert on shifted observations
+        return np.stack([expert.act(o) for o in obs])
+
+    groups = [EpisodeGroup(seed=100 * g, observe=shifted(s)) for g, s in enumerate(shifts)]
+    together = run_episode_groups("Acrobot-v1", act, 7, groups, reference_act=expert.act, max_parallel=4)
+    for group, result in zip(groups, together, strict=True):
+        alone = run_episodes(
+            "Acrobot-v1", expert.act, 7, group.seed, group.observe, expert.act, max_parallel=4
+        )
+        np.testing.assert_array_equal(result.returns, alone.returns)
+        np.testing.assert_array_equal(result.lengths, alone.lengths)
+        np.testing.assert_array_equal(result.action_match, alone.action_match)
+    # the shifted observations make the groups' episodes differ
+    assert len({tuple(r.returns) for r in together}) > 1

@@ -1,7 +1,7 @@
 """Evaluation of learnt policies: returns in suite environments and action matching on logged data.
 
-``evaluate_policy`` runs each run's policy for ``episodes`` episodes (in one vector environment)
-in each named environment. Run ``i`` (seed ``s_i``) meets its own test environment
+``evaluate_policy`` runs each run's policy for ``episodes`` episodes in each named environment,
+all runs in lockstep. Run ``i`` (seed ``s_i``) meets its own test environment
 ``suite.test_env(s_i)``, and its episodes and observation noise are seeded from ``s_i`` alone. One row per run and
 environment: raw and normalized return, and the fraction of steps where the policy took the
 expert's action on the raw state (the official code's "action match").
@@ -18,7 +18,7 @@ from icil.data import Transitions
 from icil.experts import load_expert
 from icil.metrics import action_matching
 from icil.policy import Policy
-from icil.rollout import run_episodes
+from icil.rollout import EpisodeGroup, run_episode_groups
 from icil.suites import ControlSuite
 
 DEFAULT_EPISODES = 300
@@ -35,18 +35,16 @@ def evaluate_policy(
     expert = load_expert(suite.name)
     rows = []
     for env_name in envs:
-        for run, seed in enumerate(policy.seeds):
-            features = suite.env(env_name, seed)
+        features = [suite.env(env_name, seed) for seed in policy.seeds]
+        groups = []
+        for seed, run_features in zip(policy.seeds, features, strict=True):
             episode_seed, noise_seed = np.random.SeedSequence([seed, EVAL_SEED_OFFSET]).generate_state(2)
             rng = np.random.default_rng(noise_seed)
-            result = run_episodes(
-                suite.gym_id,
-                lambda obs, run=run: policy.act(obs)[run],
-                episodes,
-                seed=int(episode_seed % EVAL_SEED_OFFSET),
-                observe=lambda states, features=features, rng=rng: features.observe(states, rng),
-                reference_act=expert.act,
-            )
+            observe = lambda states, f=run_features, rng=rng: f.observe(states, rng)  # noqa: E731
+            groups.append(EpisodeGroup(int(episode_seed % EVAL_SEED_OFFSET), observe))
+        # every run's episodes advance together: one policy call per step for all runs
+        results = run_episode_groups(suite.gym_id, policy.act, episodes, groups, reference_act=expert.act)
+        for run, (seed, result) in enumerate(zip(policy.seeds, results, strict=True)):
             rows.append(
                 {
                     "run": run,
@@ -57,7 +55,7 @@ def evaluate_policy(
                     "return_std": float(result.returns.std()),
                     "normalized_return": float(suite.normalize(result.returns.mean())),
                     "action_match": float(result.action_match.mean()),
-                    "factors": features.factors.round(6).tolist(),
+                    "factors": features[run].factors.round(6).tolist(),
                 }
             )
     return pd.DataFrame(rows)

@@ -8,7 +8,7 @@ policy (the expert) keeps acting on the raw state, which gives the official "act
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -93,51 +93,99 @@ def run_episodes(
     Episodes are seeded ``seed, seed + 1, ...`` so the same seed gives the same episodes.
     ``act`` receives ``observe(raw_states)`` (or the raw states when ``observe`` is None).
     """
-    returns, lengths, matches = [], [], []
+    (result,) = run_episode_groups(
+        gym_id,
+        lambda obs: np.asarray(act(obs[0]))[None],
+        n_episodes,
+        [EpisodeGroup(seed, observe)],
+        reference_act,
+        max_parallel,
+    )
+    return result
+
+
+@dataclass(frozen=True)
+class EpisodeGroup:
+    """Episodes seeded ``seed, seed + 1, ...``, seen through their own ``observe``."""
+
+    seed: int
+    observe: ObserveFn | None = None
+
+
+GroupActFn = Callable[[np.ndarray], np.ndarray]
+"""Maps observations ``(groups, n, d)`` to integer actions ``(groups, n)``."""
+
+
+def run_episode_groups(
+    gym_id: str,
+    act: GroupActFn,
+    n_episodes: int,
+    groups: Sequence[EpisodeGroup],
+    reference_act: ActFn | None = None,
+    max_parallel: int = 1000,
+) -> list[RolloutResult]:
+    """``n_episodes`` episodes for each group, all groups stepped in lockstep.
+
+    One ``act`` call per step serves every group (a policy with one set of weights per run, say),
+    and each group's episodes are the same as if it had been run alone.
+    """
+    parts: list[list[RolloutResult]] = [[] for _ in groups]
     for start in range(0, n_episodes, max_parallel):
         count = min(max_parallel, n_episodes - start)
-        result = _run_batch(gym_id, act, count, seed + start, observe, reference_act)
-        returns.append(result.returns)
-        lengths.append(result.lengths)
-        if result.action_match is not None:
-            matches.append(result.action_match)
-    return RolloutResult(
-        returns=np.concatenate(returns),
-        lengths=np.concatenate(lengths),
-        action_match=np.concatenate(matches) if matches else None,
-    )
+        results = _run_lockstep(gym_id, act, count, start, groups, reference_act)
+        for part, result in zip(parts, results, strict=True):
+            part.append(result)
+    return [
+        RolloutResult(
+            returns=np.concatenate([r.returns for r in part]),
+            lengths=np.concatenate([r.lengths for r in part]),
+            action_match=None if reference_act is None else np.concatenate([r.action_match for r in part]),
+        )
+        for part in parts
+    ]
 
 
-def _run_batch(
+def _run_lockstep(
     gym_id: str,
-    act: ActFn,
+    act: GroupActFn,
     count: int,
-    seed: int,
-    observe: ObserveFn | None,
+    offset: int,
+    groups: Sequence[EpisodeGroup],
     reference_act: ActFn | None,
-) -> RolloutResult:
-    batch = _EpisodeBatch(gym_id, count)
+) -> list[RolloutResult]:
+    batches = [_EpisodeBatch(gym_id, count) for _ in groups]
     try:
-        states = batch.reset(seed)
-        returns = np.zeros(count, dtype=np.float64)
-        lengths = np.zeros(count, dtype=np.int64)
-        matched = np.zeros(count, dtype=np.int64)
-        running = np.ones(count, dtype=bool)
+        states = np.stack([b.reset(g.seed + offset) for b, g in zip(batches, groups, strict=True)])
+        obs = np.stack([g.observe(s) if g.observe else s for g, s in zip(groups, states, strict=True)])
+        shape = (len(groups), count)
+        returns = np.zeros(shape, dtype=np.float64)
+        lengths = np.zeros(shape, dtype=np.int64)
+        matched = np.zeros(shape, dtype=np.int64)
+        running = np.ones(shape, dtype=bool)
         while running.any():
-            obs = observe(states) if observe is not None else states
             actions = np.asarray(act(obs)).astype(np.int64)
+            active = np.flatnonzero(running.any(axis=1))
             if reference_act is not None:
-                matched += running & (np.asarray(reference_act(states)) == actions)
-            states, rewards, terminated, truncated = batch.step(actions, running)
-            returns += np.where(running, rewards, 0.0)
-            lengths += running
-            # With next-step autoreset a finished sub-environment restarts on the following step;
-            # masking keeps every sub-environment to exactly one episode.
-            running &= ~(terminated | truncated)
+                expert = np.asarray(reference_act(states[active].reshape(-1, states.shape[-1])))
+                matched[active] += running[active] & (expert.reshape(len(active), count) == actions[active])
+            for g in active:
+                states[g], rewards, terminated, truncated = batches[g].step(actions[g], running[g])
+                returns[g] += np.where(running[g], rewards, 0.0)
+                lengths[g] += running[g]
+                # With next-step autoreset a finished sub-environment restarts on the following
+                # step; masking keeps every sub-environment to exactly one episode.
+                running[g] &= ~(terminated | truncated)
+                if running[g].any():
+                    observe = groups[g].observe
+                    obs[g] = observe(states[g]) if observe is not None else states[g]
     finally:
-        batch.close()
-    match = matched / np.maximum(lengths, 1) if reference_act is not None else None
-    return RolloutResult(returns=returns, lengths=lengths, action_match=match)
+        for batch in batches:
+            batch.close()
+    match = matched / np.maximum(lengths, 1)
+    return [
+        RolloutResult(returns[g], lengths[g], match[g] if reference_act is not None else None)
+        for g in range(len(groups))
+    ]
 
 
 def random_policy(n_actions: int, seed: int) -> ActFn:
