@@ -65,10 +65,31 @@ def _save(figure: plt.Figure, path: Path) -> None:
     atomic_write(path, buffer.getvalue())
 
 
+def _style(name: str, index: int) -> dict:
+    """A method and its IRM variant share a colour (the variant dashed); ICIL stands out."""
+    if name == "icil":
+        return {"color": "black", "linewidth": 2.4, "zorder": 5}
+    base = name.removesuffix("-irm")
+    colours = {"bc": "C0", "rcal": "C2", "edm": "C4", "valuedice": "C6"}
+    colour = colours.get(base, f"C{index % 10}")
+    return {"color": colour, "linestyle": "--" if name.endswith("-irm") else "-", "linewidth": 1.4}
+
+
 def _lines(axis, table: pd.DataFrame, x: str, series: str, label=lambda s: s) -> None:
-    for name, part in table.groupby(series, sort=False):
+    for index, (name, part) in enumerate(table.groupby(series, sort=False)):
         part = part.sort_values(x)
-        axis.errorbar(part[x], part["mean"], yerr=part["sem"], marker="o", capsize=3, label=label(name))
+        style = _style(name, index) if series == "method" else {}
+        axis.errorbar(
+            part[x],
+            part["mean"],
+            yerr=part["sem"],
+            marker="o",
+            markersize=4,
+            capsize=3,
+            label=label(name),
+            **style,
+        )
+    axis.set_xticks(sorted(set(table[x])))
     axis.axhline(1.0, color="grey", linestyle=":", linewidth=0.8)
     axis.axhline(0.0, color="grey", linestyle=":", linewidth=0.8)
 
@@ -176,13 +197,13 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path) -> s
         )
     series = "ablation" if experiment == "ablations" else "method"
     table = summarize(test, [series, "n_traj"])
-    figure, axis = plt.subplots(figsize=(5.6, 3.8))
+    figure, axis = plt.subplots(figsize=(6.4, 3.8))
     _lines(axis, table, "n_traj", series, _name if series == "method" else (lambda s: s))
     axis.set_xlabel("trajectories per training environment")
     axis.set_ylabel("normalized test return")
     title = "ICIL ablations" if experiment == "ablations" else "Test environment"
     axis.set_title(f"{title}, {suite}")
-    axis.legend(fontsize=7, ncol=2)
+    axis.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     _save(figure, path)
     number = "5" if experiment == "ablations" else "3"
     comparison = _icil_against_best_baseline(table) if series == "method" else []
