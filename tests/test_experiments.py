@@ -124,9 +124,14 @@ def test_report_draws_every_figure(tmp_path):
         baselines = stats.loc[n_traj].drop(index="icil")
         best = baselines["mean"].idxmax()
         icil, baseline = stats.loc[(n_traj, "icil")], baselines.loc[best]
+        paired = (
+            rows[rows["method"] == "icil"].set_index(["n_traj", "run"])["normalized_return"]
+            - rows[rows["method"] == best].set_index(["n_traj", "run"])["normalized_return"]
+        )
+        gaps = paired.loc[n_traj]
         expected = (
             f"| {n_traj} | {best.upper()} | {baseline['mean']:.3f} ± {baseline['sem']:.3f} | "
-            f"{icil['mean']:.3f} ± {icil['sem']:.3f} | {icil['mean'] - baseline['mean']:+.3f} |"
+            f"{icil['mean']:.3f} ± {icil['sem']:.3f} | {gaps.mean():+.3f} ± {gaps.std() / np.sqrt(len(gaps)):.3f} |"
         )
         assert expected in report
 

@@ -206,7 +206,7 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path) -> s
     axis.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     _save(figure, path)
     number = "5" if experiment == "ablations" else "3"
-    comparison = _icil_against_best_baseline(table) if series == "method" else []
+    comparison = _icil_against_best_baseline(table, test) if series == "method" else []
     if series == "method":
         table = table.assign(method=table["method"].map(_name))
     return "\n".join(
@@ -214,16 +214,24 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path) -> s
     )
 
 
-def _icil_against_best_baseline(table: pd.DataFrame) -> list[str]:
-    """ICIL against the baseline with the highest mean at each N, with the gap in standard errors."""
+def _icil_against_best_baseline(table: pd.DataFrame, rows: pd.DataFrame) -> list[str]:
+    """ICIL against the baseline with the highest mean at each N.
+
+    Run r gives every method the same demonstrations and test environment, so the gap is also
+    given paired: the mean and standard error over runs of ICIL's return minus the baseline's.
+    """
     if "icil" not in set(table["method"]) or len(set(table["method"])) < 2:
         return []
     lines = [
-        "ICIL against the best baseline at each N (gap = ICIL - baseline, z = gap / combined s.e.):",
+        "ICIL against the best baseline at each N (gap = ICIL - baseline; paired over runs, "
+        "which share demonstrations and test environment):",
         "",
-        "| N | best baseline | baseline | ICIL | gap | z |",
+        "| N | best baseline | baseline | ICIL | paired gap | gap / s.e. |",
         "|---|---|---|---|---|---|",
     ]
+    per_run = rows[rows["status"] == "ok"].pivot_table(
+        index=["n_traj", "run"], columns="method", values="normalized_return"
+    )
     for n_traj, part in table.groupby("n_traj", sort=True):
         icil = part[part["method"] == "icil"]
         baselines = part[part["method"] != "icil"]
@@ -231,12 +239,12 @@ def _icil_against_best_baseline(table: pd.DataFrame) -> list[str]:
             continue
         icil_row = icil.iloc[0]
         best = baselines.loc[baselines["mean"].idxmax()]
-        gap = icil_row["mean"] - best["mean"]
-        spread = float(np.hypot(icil_row["sem"], best["sem"]))
-        z = f"{gap / spread:+.1f}" if spread > 0 else "n/a"
+        gaps = (per_run.loc[n_traj, "icil"] - per_run.loc[n_traj, best["method"]]).dropna()
+        gap_sem = float(gaps.std() / np.sqrt(len(gaps))) if len(gaps) > 1 else 0.0
+        ratio = f"{gaps.mean() / gap_sem:+.1f}" if gap_sem > 0 else "n/a"
         lines.append(
             f"| {n_traj} | {_name(best['method'])} | {best['mean']:.3f} ± {best['sem']:.3f} | "
-            f"{icil_row['mean']:.3f} ± {icil_row['sem']:.3f} | {gap:+.3f} | {z} |"
+            f"{icil_row['mean']:.3f} ± {icil_row['sem']:.3f} | {gaps.mean():+.3f} ± {gap_sem:.3f} | {ratio} |"
         )
     return [*lines, ""]
 
