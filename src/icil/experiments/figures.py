@@ -185,6 +185,8 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path) -> s
         return "\n".join(lines)
     if experiment == "noise":
         table = summarize(test, ["method", "n_spurious"])
+        order = {method: i for i, method in enumerate(_method_order(table["method"]))}
+        table = table.sort_values("method", key=lambda m: m.map(order), kind="stable")
         figure, axis = plt.subplots(figsize=(5.0, 3.6))
         _lines(axis, table, "n_spurious", "method", _name)
         axis.set_xlabel("number of spurious variables k")
@@ -193,7 +195,12 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path) -> s
         axis.legend(fontsize=8)
         _save(figure, path)
         return "\n".join(
-            [f"## Figure 7: spurious variables, {suite}", "", *_markdown(table, "method", "n_spurious"), ""]
+            [
+                f"## Figure 7: spurious variables, {suite}",
+                "",
+                *_markdown(table.assign(method=table["method"].map(_name)), "method", "n_spurious"),
+                "",
+            ]
         )
     series = "ablation" if experiment == "ablations" else "method"
     table = summarize(test, [series, "n_traj"])
