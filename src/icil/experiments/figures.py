@@ -66,8 +66,8 @@ def _save(figure: plt.Figure, path: Path) -> None:
 
 
 def _style(name: str, index: int) -> dict:
-    """A method and its IRM variant share a colour (the variant dashed); ICIL stands out."""
-    if name == "icil":
+    """A method and its IRM variant share a colour (the variant dashed); full ICIL stands out."""
+    if name in ("icil", "full"):
         return {"color": "black", "linewidth": 2.4, "zorder": 5}
     base = name.removesuffix("-irm")
     colours = {"bc": "C0", "rcal": "C2", "edm": "C4", "valuedice": "C6"}
@@ -78,7 +78,7 @@ def _style(name: str, index: int) -> dict:
 def _lines(axis, table: pd.DataFrame, x: str, series: str, label=lambda s: s) -> None:
     for index, (name, part) in enumerate(table.groupby(series, sort=False)):
         part = part.sort_values(x)
-        style = _style(name, index) if series == "method" else {}
+        style = _style(name, index) if series in ("method", "ablation") else {}
         axis.errorbar(
             part[x],
             part["mean"],
