@@ -36,12 +36,13 @@ NATIVE_VECTOR_ENVS: dict[str, Callable[[int], gym.vector.VectorEnv]] = {"Acrobot
 """Tasks gymnasium does not vectorize natively but icil does (same dynamics, same seeding)."""
 
 
-def make_vector_env(gym_id: str, num_envs: int) -> gym.vector.VectorEnv:
-    """A vector environment of ``num_envs`` copies of ``gym_id``, natively vectorized if possible."""
+def native_vector_env(gym_id: str, num_envs: int) -> gym.vector.VectorEnv | None:
+    """``num_envs`` copies of ``gym_id`` in one natively vectorized environment; None if there is none."""
     if gym_id in NATIVE_VECTOR_ENVS:
         return NATIVE_VECTOR_ENVS[gym_id](num_envs)
-    mode = "vector_entry_point" if gym.spec(gym_id).vector_entry_point else "sync"
-    return gym.make_vec(gym_id, num_envs=num_envs, vectorization_mode=mode)
+    if gym.spec(gym_id).vector_entry_point:
+        return gym.make_vec(gym_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
+    return None
 
 
 class _EpisodeBatch:
@@ -53,9 +54,8 @@ class _EpisodeBatch:
     """
 
     def __init__(self, gym_id: str, count: int):
-        vectorized = gym_id in NATIVE_VECTOR_ENVS or gym.spec(gym_id).vector_entry_point
-        self.vector_env = make_vector_env(gym_id, count) if vectorized else None
-        self.envs = [] if vectorized else [gym.make(gym_id) for _ in range(count)]
+        self.vector_env = native_vector_env(gym_id, count)
+        self.envs = [] if self.vector_env is not None else [gym.make(gym_id) for _ in range(count)]
 
     def reset(self, seed: int) -> np.ndarray:
         if self.vector_env is not None:

@@ -54,21 +54,21 @@ class Cell:
         return {"steps": self.steps, **ABLATIONS[self.ablation], **dict(self.overrides)}
 
     def method_config(self) -> dict[str, Any] | None:
-        """The method's full config (defaults included), or None for a reference row such as the clinicians'."""
+        """The method's full config (defaults included); None for a reference row such as the
+        clinicians', and for an invalid config (the cell then fails and its row holds the error)."""
         from icil.algorithms import METHODS, get_method
 
         if self.method not in METHODS:
             return None
-        return get_method(self.method).Config.from_dict(self.method_overrides()).to_dict()
+        try:
+            return get_method(self.method).Config.from_dict(self.method_overrides()).to_dict()
+        except IcilError:
+            return None
 
     def config_hash(self) -> str:
         """A hash of everything that determines the cell's numbers (not its wall time), including the
         method's resolved config, so that changing a default makes earlier rows stale."""
-        try:
-            method_config = self.method_config()
-        except IcilError:
-            method_config = None  # an invalid config fails the cell, which records the error
-        content = {**dataclasses.asdict(self), "method_config": method_config}
+        content = {**dataclasses.asdict(self), "method_config": self.method_config()}
         content["overrides"] = sorted(self.method_overrides().items())
         return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[:12]
 

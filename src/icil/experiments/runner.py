@@ -232,14 +232,14 @@ def _cell_key(cell: Cell) -> tuple:
 CONFIGS_FILE = "configs.json"
 
 
-def record_config(path: Path, cell: Cell) -> None:
-    """Add the cell's full method config to ``configs.json`` (keyed by config hash) beside its table."""
+def record_configs(path: Path, cells: Sequence[Cell]) -> None:
+    """Add the cells' full method configs to ``configs.json`` (keyed by config hash) beside their table."""
     configs = json.loads(path.read_text()) if path.exists() else {}
-    try:
-        method_config = cell.method_config()
-    except IcilError:
-        method_config = None  # the cell failed on its config; its row holds the error
-    configs[cell.config_hash()] = {"cell": dataclasses.asdict(cell), "method_config": method_config}
+    for cell in cells:
+        configs[cell.config_hash()] = {
+            "cell": dataclasses.asdict(cell),
+            "method_config": cell.method_config(),
+        }
     atomic_write(path, (json.dumps(configs, indent=2, sort_keys=True, default=str) + "\n").encode())
 
 
@@ -272,16 +272,17 @@ def run_grid(
         raise IcilError(f"unknown backend '{backend}'; choose local or ray")
     for done, (cell, rows) in enumerate(runner(pending), start=1):
         tables[table_path(out, cell)].append(rows)
-        record_config(table_path(out, cell).with_name(CONFIGS_FILE), cell)
+        record_configs(table_path(out, cell).with_name(CONFIGS_FILE), [cell])
         if on_cell is not None:
             on_cell(cell, rows, done, len(pending))
     for path, table in tables.items():
         if not path.exists():
             write_csv(table.frame, path)
-    for cell in cells:  # cells finished by an earlier sweep too
-        path = table_path(out, cell)
-        if _cell_key(cell) in tables[path].finished():
-            record_config(path.with_name(CONFIGS_FILE), cell)
+    for path, table in tables.items():  # cells finished by an earlier sweep too
+        finished = table.finished()
+        done_here = [c for c in cells if table_path(out, c) == path and _cell_key(c) in finished]
+        if done_here:
+            record_configs(path.with_name(CONFIGS_FILE), done_here)
     return list(tables)
 
 
