@@ -160,10 +160,14 @@ CASES = [
     ("ablation-bc", args(*REPRODUCE, "--ablations", "no-inv"), "use them with --methods icil only"),
     ("ablation-foo", args(*REPRODUCE, "--methods", "icil", "--ablations", "foo"), "unknown ablation"),
     ("experiment", args("reproduce", "figure9", "--out", "{tmp}/out"), "unknown experiment 'figure9'"),
-    ("table2-method", args("reproduce", "table2", "--methods", "foo", "--out", "{tmp}/o"), "unknown method"),
+    (
+        "table2-method",
+        args("reproduce", "table2-paper", "--methods", "foo", "--out", "{tmp}/o"),
+        "unknown method",
+    ),
     (
         "table2-env",
-        args("reproduce", "table2", "--eval-envs", "x", "--out", "{tmp}/o"),
+        args("reproduce", "table2-paper", "--eval-envs", "x", "--out", "{tmp}/o"),
         "has no environment x",
     ),
     ("experts-episodes", args("experts", "evaluate", "cartpole", "--episodes", "0"), "--episodes must be"),

@@ -262,7 +262,8 @@ CASES: list[tuple[str, Callable[[Path], Callable[[], object]], tuple[str, ...]]]
             r,
             "train1",
             **{k: (lambda a: a[:0]) for k in ("obs", "next_obs", "actions")}
-            | {k: (lambda a: a[:0]) for k in ("terminated", "env_ids", "episode_ids", "timesteps")},
+            | {k: (lambda a: a[:0]) for k in ("terminated", "env_ids", "episode_ids", "timesteps")}
+            | {k: (lambda a: a[:0]) for k in ("rewards", "truncated")},
         ),
         ("train1.npz", "environment 'train1' has no rows"),
     ),

@@ -60,7 +60,7 @@ def test_missing_table_is_one_line(tmp_path):
 
 
 def test_tiny_table2_with_the_clinicians_ceiling(tmp_path):
-    grid = load_grid("table2", methods=["bc", "clinician"], n_traj=[40], runs=2, steps=30)
+    grid = load_grid("table2-paper", methods=["bc", "clinician"], n_traj=[40], runs=2, steps=30)
     (path,) = run_grid(grid, tmp_path)
     frame = pd.read_csv(path)
     assert (frame["status"] == "ok").all()
@@ -69,5 +69,5 @@ def test_tiny_table2_with_the_clinicians_ceiling(tmp_path):
     ceiling = frame[frame["method"] == "clinician"]
     assert list(ceiling["env"]) == ["hospital-3"] * 2 and (ceiling["auc"] > 0.6).all()
     written = report_directory(tmp_path)
-    assert any(p.name == "table2_icu-hospitals.png" for p in written)
+    assert any(p.name == "table2-paper_icu-hospitals.png" for p in written)
     assert "| Clinicians (ceiling) |" in (path.parent / "report.md").read_text()

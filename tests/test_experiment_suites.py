@@ -11,9 +11,7 @@ from icil.algorithms.base import DataSpec
 from icil.errors import IcilError
 from icil.experiments import table2
 from icil.experiments.grid import load_grid
-from icil.experiments.results_table import COLUMNS
-from icil.experiments.runner import run_cell
-from icil.experiments.selection import Selection
+from icil.experiments.results_table import ALL_COLUMNS
 from icil.experiments.suites import (
     SUITE_KINDS,
     ClinicalExperiment,
@@ -23,7 +21,7 @@ from icil.experiments.suites import (
     experiment_suite,
     suite_kind,
 )
-from icil.metrics import action_matching
+from icil.metrics import INTERVAL_NAMES, action_matching
 from icil.policy import from_fit
 from icil.suites import TASKS
 
@@ -40,7 +38,7 @@ def cartpole_cell():
 
 @pytest.fixture(scope="module")
 def clinical_cell():
-    return cell_of("table2", "bc", n_traj=[30])
+    return cell_of("table2-paper", "bc", n_traj=[30])
 
 
 def test_every_suite_a_grid_names_has_one_interface_and_an_unknown_one_is_refused_in_one_line():
@@ -91,21 +89,10 @@ def test_evaluation_rows_hold_results_table_columns_only(which, cartpole_cell, c
     learner = build_method("bc", DataSpec.of(datasets[0]), cell.method_overrides())
     policy = from_fit(learner, fit(learner, datasets, [0, 1]).state, (0, 1), {"suite": suite.to_json()})
     rows = suite.evaluate(policy, cell)
-    scored = {"return", "normalized_return", "test_factors"} if which == "cartpole" else {"acc", "auc", "apr"}
+    clinical = {"acc", "auc", "apr", *INTERVAL_NAMES}
+    scored = {"return", "normalized_return", "test_factors"} if which == "cartpole" else clinical
     assert all(set(row) == {"run", "env", "action_match", *scored} for row in rows)
-    assert set(scored) | {"run", "env", "action_match"} <= set(COLUMNS)
+    assert set(scored) | {"run", "env", "action_match"} <= set(ALL_COLUMNS)
     assert sorted((r["run"], r["env"]) for r in rows) == sorted(
         (run, env) for run in (0, 1) for env in cell.eval_envs
     )
-
-
-def test_model_selection_is_refused_by_the_clinical_interface_in_one_line(clinical_cell):
-    selecting = dataclasses.replace(clinical_cell, selection=Selection(n_configs=2))
-    suite = experiment_suite(selecting)
-    assert not suite.supports_selection and ControlExperiment.supports_selection
-    with pytest.raises(
-        IcilError, match="model selection runs on the control suites; icu-hospitals is clinical"
-    ):
-        suite.search(selecting)
-    (row,) = run_cell(selecting).rows  # the runner records the refusal as the cell's failed row
-    assert row["status"] == "failed" and "icu-hospitals is clinical" in row["error"]

@@ -161,7 +161,7 @@ def test_a_bad_search_space_is_a_one_line_error_naming_the_file(tmp_path, space,
 @pytest.mark.parametrize(
     ("grid", "message"),
     [
-        (dict(experiment="table2", select="train-val", oracle=False), "icu-hospitals is clinical"),
+        (dict(experiment="table2-paper", select="train-val", oracle=True), "icu-hospitals has none"),
         (dict(experiment="figure3-selected", eval_envs=["train0"]), "oracle needs 'test' in eval_envs"),
     ],
 )

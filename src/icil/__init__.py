@@ -29,4 +29,14 @@ def _ask_for_cpu_devices() -> None:
 
 _ask_for_cpu_devices()
 
+
+def _register_gymnasium_envs() -> None:
+    """``gymnasium.make("icil/CartPole-spurious-v0", ...)`` and the other suites' environments."""
+    from icil.envs.registration import register_envs
+
+    register_envs()
+
+
+_register_gymnasium_envs()
+
 __version__ = "0.1.0"

@@ -25,6 +25,43 @@ app.add_typer(experts_app, name="experts")
 console = Console()
 err_console = Console(stderr=True)
 
+# The registries, spelled out for the help texts: importing them loads JAX (seconds) just to print
+# --help. tests/test_packaging.py checks that they name exactly what the registries hold.
+METHOD_NAMES = "bc, bc-irm, rcal, rcal-irm, edm, edm-irm, valuedice, valuedice-irm, icil"
+"""``icil.algorithms.METHODS``."""
+CONTROL_SUITES = "cartpole, acrobot or lunarlander"
+"""``icil.suites.TASKS``; lunarlander needs the box2d extra."""
+GRID_SUITES = "cartpole, acrobot, lunarlander, icu-hospitals"
+"""``icil.experiments.suites.SUITE_KINDS``: the control suites and the clinical one."""
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        console.print(f"icil {_version()}", highlight=False)
+        raise typer.Exit()
+
+
+def _version() -> str:
+    """The installed distribution's version (the package's own when run from a source tree)."""
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("icil")
+    except importlib.metadata.PackageNotFoundError:
+        from icil import __version__
+
+        return __version__
+
+
+@app.callback()
+def _main_options(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_print_version, is_eager=True, help="print the version and exit"),
+    ] = False,
+) -> None:
+    """Invariant Causal Imitation Learning: learn from several environments, act well in a new one."""
+
 
 MAX_SEED = 2**32 - 1  # what a JAX PRNG key and numpy's SeedSequence both take
 
@@ -82,7 +119,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, str]:
 
 @experts_app.command("train")
 def experts_train(
-    task: Annotated[str, typer.Argument(help="cartpole, acrobot or lunarlander")],
+    task: Annotated[str, typer.Argument(help=CONTROL_SUITES)],
     algo: Annotated[str, typer.Option(help="ppo or dqn (rl-zoo3 hyperparameters)")] = "ppo",
     seed: int = 0,
     timesteps: Annotated[int | None, typer.Option(help="override rl-zoo3's n_timesteps")] = None,
@@ -103,7 +140,7 @@ def experts_train(
 
 @experts_app.command("evaluate")
 def experts_evaluate(
-    task: Annotated[str, typer.Argument(help="cartpole, acrobot or lunarlander")],
+    task: Annotated[str, typer.Argument(help=CONTROL_SUITES)],
     episodes: int = 100,
     seed: int = 0,
 ) -> None:
@@ -126,7 +163,7 @@ def experts_evaluate(
 @app.command()
 def collect(
     out: Annotated[Path, typer.Option(help="new dataset directory")],
-    suite: Annotated[str | None, typer.Option(help="cartpole, acrobot or lunarlander")] = None,
+    suite: Annotated[str | None, typer.Option(help=CONTROL_SUITES)] = None,
     n_traj: Annotated[int | None, typer.Option(help="trajectories from each training environment")] = None,
     seed: int = 0,
     n_spurious: Annotated[int, typer.Option(help="number of spurious variables k")] = 3,
@@ -159,8 +196,16 @@ def collect(
     n_actions: Annotated[
         int | None, typer.Option(help="table: number of actions (default: max action + 1)")
     ] = None,
+    from_minari: Annotated[
+        str | None,
+        typer.Option(help="comma-separated Minari dataset ids instead of a suite, one environment each"),
+    ] = None,
+    minari_root: Annotated[
+        Path | None,
+        typer.Option(help="Minari's datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"),
+    ] = None,
 ) -> None:
-    """Record expert demonstrations in a suite's training environments, or read your own table."""
+    """Record expert demonstrations in a suite's training environments, or read your own table or Minari datasets."""
     from icil.collect import collect_to_dir
     from icil.data import load_dataset
     from icil.io import check_output_directory
@@ -168,6 +213,11 @@ def collect(
 
     check_output_directory(out)
     check_seed(seed)
+    if from_table is not None and from_minari is not None:
+        raise IcilError("give --from-table or --from-minari, not both")
+    if from_minari is not None:
+        _collect_minari(_str_list(from_minari) or [], out, minari_root)
+        return
     if from_table is not None:
         _collect_table(
             from_table,
@@ -223,6 +273,38 @@ def _collect_table(source: Path, out: Path, options: dict) -> None:
     )
 
 
+def _collect_minari(ids: list[str], out: Path, root: Path | None) -> None:
+    """Minari datasets, one environment each, saved as the icil dataset OUT."""
+    from icil.data import load_dataset
+    from icil.minari_io import import_minari_to_dir
+
+    check_new_directory(out)
+    path = import_minari_to_dir(ids, out, root)
+    counts = load_dataset(path).manifest["counts"]
+    console.print(
+        f"dataset written to {path}: " + ", ".join(f"{k} {v} transitions" for k, v in counts.items())
+    )
+
+
+@app.command()
+def export(
+    dataset: Annotated[Path, typer.Argument(help="dataset directory made by 'icil collect'")],
+    name: Annotated[str, typer.Argument(help="Minari name: environment ENV becomes NAME-ENV/expert-v0")],
+    to: Annotated[str, typer.Option(help="the format to write: minari")],
+    minari_root: Annotated[
+        Path | None,
+        typer.Option(help="Minari's datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"),
+    ] = None,
+) -> None:
+    """Write a dataset in another format: each environment as one Minari dataset."""
+    from icil.minari_io import default_root, export_minari
+
+    if to != "minari":
+        raise IcilError(f"--to {to!r} is not a format icil writes; choose minari")
+    ids = export_minari(dataset, name, minari_root)
+    console.print(f"Minari datasets written under {minari_root or default_root()}: {', '.join(ids)}")
+
+
 def check_new_directory(path: Path, flag: str = "--out") -> None:
     """Refuse, before any work, an output that cannot be made or already holds something."""
     from icil.io import check_output_directory
@@ -237,22 +319,33 @@ def check_new_directory(path: Path, flag: str = "--out") -> None:
 
 @app.command()
 def train(
-    method: Annotated[str, typer.Option(help="imitation method, e.g. bc or icil")],
+    method: Annotated[str, typer.Option(help=f"imitation method: {METHOD_NAMES}")],
     data: Annotated[Path, typer.Option(help="dataset directory made by 'icil collect'")],
     out: Annotated[Path, typer.Option(help="new policy directory")],
     seeds: Annotated[str, typer.Option(help="a count (3 = seeds 0,1,2) or a list (0,4,7)")] = "1",
     steps: Annotated[int | None, typer.Option(help="updates (default: the method's, 10k)")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="config override key=value")] = None,
+    holdout: Annotated[
+        float | None,
+        typer.Option(help="hold out this fraction of each environment's trajectories; score it per chunk"),
+    ] = None,
+    tensorboard: Annotated[
+        Path | None, typer.Option(help="also log the curves for TensorBoard here (the 'tensorboard' extra)")
+    ] = None,
 ) -> None:
-    """Train a method on a dataset, all seeds together, and save the policy."""
+    """Train a method on a dataset, all seeds together, and save the policy and its training
+    curves (history.csv: one row per chunk of updates and run)."""
     from icil.algorithms import build_method, get_method
     from icil.algorithms.base import DataSpec
     from icil.data import load_dataset
+    from icil.experiments.curves import CurveRecorder, split_for_training, write_history
     from icil.io import check_output_directory
     from icil.policy import CONFIG_FILE, from_fit
     from icil.progress import fit_with_progress
 
     check_output_directory(out)
+    if tensorboard is not None:
+        check_output_directory(tensorboard, "--tensorboard")
     if (out / CONFIG_FILE).exists():
         raise IcilError(f"{out}: a policy is already saved there; choose another --out")
     run_seeds = parse_seeds(seeds)
@@ -261,17 +354,25 @@ def train(
         overrides["steps"] = steps
     get_method(method).Config.from_dict(overrides)  # a bad method or config fails before loading data
     dataset = load_dataset(data)
-    learner = build_method(method, DataSpec.of(dataset.transitions), overrides)
-    result = fit_with_progress(learner, [dataset.transitions], run_seeds, console)
+    transitions, split = split_for_training(dataset.transitions, holdout)
+    learner = build_method(method, DataSpec.of(transitions), overrides)
+    with CurveRecorder(learner, run_seeds, split, tensorboard) as recorder:
+        result = fit_with_progress(
+            learner, [transitions], run_seeds, console, recorder.on_state, recorder.on_history
+        )
     info = {
         "data": str(data),
         "suite": dataset.manifest.get("suite"),
         "table": dataset.manifest.get("table"),
         "seconds": result.seconds,
     }
+    if split is not None:
+        info["holdout"] = {"fraction": holdout, "heldout_transitions_per_env": split[1].env_counts().tolist()}
     path = from_fit(learner, result.state, tuple(run_seeds), info).save(out)
+    curves = write_history(path, recorder.history(result), run_seeds)
     console.print(
-        f"policy of {len(run_seeds)} run(s) written to {path} ({sum(result.seconds.values()):.1f} s)"
+        f"policy of {len(run_seeds)} run(s) written to {path} ({sum(result.seconds.values()):.1f} s); "
+        f"training curves in {curves}"
     )
 
 
@@ -282,7 +383,7 @@ def train(
 def evaluate(
     policy: Annotated[Path, typer.Option(help="policy directory made by 'icil train'")],
     suite: Annotated[
-        str | None, typer.Option(help="suite (default: the one the policy was trained on)")
+        str | None, typer.Option(help=f"{CONTROL_SUITES} (default: the one the policy was trained on)")
     ] = None,
     episodes: int = 300,
     envs: Annotated[str, typer.Option(help="comma-separated environments")] = "train0,test",
@@ -354,6 +455,74 @@ def _evaluate_matching(policy, data: Path, target: Path) -> None:
     console.print(f"written to {target}")
 
 
+# --------------------------------------------------------------------------- predict and export
+
+
+@app.command()
+def predict(
+    policy: Annotated[Path, typer.Option(help="policy directory made by 'icil train'")],
+    out: Annotated[Path, typer.Option(help="predictions file, .csv or .parquet (replaced if it exists)")],
+    data: Annotated[Path | None, typer.Option(help="a dataset directory made by 'icil collect'")] = None,
+    table: Annotated[
+        Path | None, typer.Option(help="a long table (CSV or Parquet) with the policy's covariates")
+    ] = None,
+    run: Annotated[int | None, typer.Option(help="one run (default: every run)")] = None,
+    site_column: Annotated[str, typer.Option(help="table: the site (hospital) column")] = "site",
+    stay_column: Annotated[str, typer.Option(help="table: the stay (patient episode) column")] = "stay_id",
+    hour_column: Annotated[str, typer.Option(help="table: the hour column")] = "hour",
+    action_column: Annotated[
+        str, typer.Option(help="table: the logged action column (optional in the table)")
+    ] = "action",
+) -> None:
+    """Action probabilities of each run for every row of a dataset or table, written to a file."""
+    from icil.data import load_dataset
+    from icil.policy import Policy
+    from icil.predict import check_prediction_file, predict_dataset, predict_table, write_predictions
+
+    target = check_prediction_file(out)
+    if (data is None) == (table is None):
+        raise IcilError("give one of --data DATASET_DIR or --table FILE")
+    loaded = Policy.load(policy)
+    if run is not None:
+        loaded.check_run(run)
+    if data is not None:
+        rows = predict_dataset(loaded, load_dataset(data), runs=run)
+    else:
+        columns = dict(
+            site_column=site_column,
+            stay_column=stay_column,
+            hour_column=hour_column,
+            action_column=action_column,
+        )
+        rows = predict_table(loaded, table, runs=run, **columns)
+    write_predictions(rows, target)
+    runs = loaded.n_runs if run is None else 1
+    console.print(f"{len(rows)} predictions ({runs} run(s) x {len(rows) // runs} rows) written to {target}")
+
+
+@app.command("export-policy")
+def export_policy_command(
+    policy: Annotated[Path, typer.Option(help="policy directory made by 'icil train'")],
+    out: Annotated[Path, typer.Option(help="FILE.jaxexport; FILE.jaxexport.json describes it")],
+    run: Annotated[int, typer.Option(help="the run to export")] = 0,
+    platforms: Annotated[str, typer.Option(help="comma-separated: cpu, cuda, rocm, tpu")] = "cpu,cuda",
+) -> None:
+    """Export one run as a serialized JAX function (observations to action probabilities, any batch)."""
+    from icil.policy import Policy
+    from icil.predict import check_export_file, check_platforms, export_policy, sidecar_path
+
+    target = check_export_file(out)
+    chosen = check_platforms(_str_list(platforms) or [])
+    loaded = Policy.load(policy)
+    loaded.check_run(run)
+    export_policy(loaded, target, run=run, platforms=chosen)
+    spec = loaded.method.spec
+    console.print(
+        f"run {run} of {policy} exported to {target} (float32 ({spec.obs_dim},) observations in a batch, "
+        f"{spec.n_actions} action probabilities out, {', '.join(chosen)}); described in {sidecar_path(target)}"
+    )
+
+
 # --------------------------------------------------------------------------- experiments
 
 
@@ -376,13 +545,21 @@ def _str_list(text: str | None) -> list[str] | None:
 @app.command()
 def reproduce(
     experiment: Annotated[
-        str, typer.Argument(help="figure3, figure3-selected, ablations, train-test, noise or table2")
+        str,
+        typer.Argument(
+            help="figure3, figure3-selected, ablations, train-test, noise, table2-calibration, table2 "
+            "(on the calibration's chosen variant), table2-paper or table2-25"
+        ),
     ],
-    suite: Annotated[str | None, typer.Option(help="comma-separated suites (default: the grid's)")] = None,
+    suite: Annotated[
+        str | None, typer.Option(help=f"comma-separated suites: {GRID_SUITES} (default: the grid's)")
+    ] = None,
     quick: Annotated[
         bool, typer.Option(help="reduced grid: 2 runs, N in {1, 10}, 2000 updates, 50 episodes")
     ] = False,
-    methods: Annotated[str | None, typer.Option(help="comma-separated methods")] = None,
+    methods: Annotated[
+        str | None, typer.Option(help=f"comma-separated methods: {METHOD_NAMES} (default: the grid's)")
+    ] = None,
     n_traj: Annotated[str | None, typer.Option(help="comma-separated N")] = None,
     n_spurious: Annotated[str | None, typer.Option(help="comma-separated k")] = None,
     ablations: Annotated[str | None, typer.Option(help="comma-separated ablations (ICIL)")] = None,
@@ -395,7 +572,7 @@ def reproduce(
         str | None,
         typer.Option(
             help="train-val: select each method's config on held-out training trajectories (the grid's "
-            "[selection] search spaces, or figure3-selected's); paper: the paper's configs"
+            "\\[selection] search spaces, or figure3-selected's); paper: the paper's configs"
         ),
     ] = None,
     n_configs: Annotated[int | None, typer.Option(help="configs searched per method (with --select)")] = None,
@@ -418,10 +595,11 @@ def reproduce(
     ] = False,
 ) -> None:
     """Run one of the paper's experiments (resumable), then draw its figures and report."""
+    from icil.experiments.calibration import CALIBRATION, CHOICE_FILE, read_choice_line, write_calibration
     from icil.experiments.figures import report_directory
     from icil.experiments.grid import load_grid
     from icil.experiments.runner import run_grid
-    from icil.io import check_output_directory, output_lock
+    from icil.io import check_output_directory, output_lock, resolve_inside
     from icil.progress import sweep_progress
     from icil.workers import available_cores
 
@@ -438,6 +616,7 @@ def reproduce(
         select=select,
         n_configs=n_configs,
         oracle=oracle,
+        results=out,
         suites=_str_list(suite),
         methods=_str_list(methods),
         n_traj=_int_list(n_traj, "--n-traj"),
@@ -450,7 +629,7 @@ def reproduce(
     )
     grid.check_known()
     cells = grid.cells()
-    rollouts = "" if grid.experiment == "table2" else f", {grid.episodes} episodes per environment"
+    rollouts = "" if grid.experiment.startswith("table2") else f", {grid.episodes} episodes per environment"
     console.print(
         f"{grid.experiment}: {len(cells)} cells x {grid.runs} runs, {grid.steps} updates{rollouts}; results under {out}"
     )
@@ -474,6 +653,9 @@ def reproduce(
     written = []
     for table in tables:
         written += report_directory(table.parent)
+    if grid.experiment == CALIBRATION:  # the pre-registered choice of table 2's variant
+        written += write_calibration(resolve_inside(out, CALIBRATION))
+        console.print(read_choice_line(resolve_inside(out, CALIBRATION, CHOICE_FILE)), highlight=False)
     console.print("tables: " + ", ".join(str(t) for t in tables))
     console.print("figures and reports: " + ", ".join(str(w) for w in written))
 
@@ -488,6 +670,40 @@ def report(directory: Annotated[Path, typer.Argument(help="a folder holding resu
 
     for path in report_directory(directory):
         console.print(f"wrote {path}")
+
+
+@app.command()
+def diagnose(
+    suite: Annotated[
+        str | None, typer.Option(help="comma-separated control suites (default: all three)")
+    ] = None,
+    methods: Annotated[str | None, typer.Option(help="comma-separated: bc, edm, icil, icil-official")] = None,
+    n_traj: Annotated[int, typer.Option(help="trajectories per training environment")] = 10,
+    runs: int = 10,
+    steps: Annotated[int, typer.Option(help="updates per method")] = 10_000,
+    episodes: Annotated[int, typer.Option(help="episodes per evaluation environment")] = 100,
+    out: Annotated[Path, typer.Option(help="output directory (resumable)")] = Path("results/diagnosis"),
+    wait: Annotated[bool, typer.Option(help="wait for another run writing into OUT")] = False,
+) -> None:
+    """The decomposition report: BC, EDM, ICIL and official-code ICIL with and without the identifier,
+    with the paper's and the official test factors; says per suite whether methods can be told apart."""
+    from icil.experiments.diagnosis import METHODS, SUITES, DiagnosisSettings, run_diagnosis
+    from icil.progress import sweep_progress
+
+    for value, flag in ((n_traj, "--n-traj"), (runs, "--runs"), (steps, "--steps"), (episodes, "--episodes")):
+        check_at_least(value, flag)
+    settings = DiagnosisSettings(n_traj=n_traj, runs=runs, steps=steps, episodes=episodes)
+    with sweep_progress("diagnosis", console) as on_cell:
+        run_diagnosis(
+            out,
+            suites=_str_list(suite) or SUITES,
+            methods=_str_list(methods) or tuple(METHODS),
+            settings=settings,
+            on_cell=on_cell,
+            wait=wait,
+        )
+    for name in ("report.md", "damage.csv", "decomposition.png"):
+        console.print(f"wrote {out / name}")
 
 
 # --------------------------------------------------------------------------- demo

@@ -1,8 +1,10 @@
 """Expert demonstrations in a suite's training environments, as ``Transitions``.
 
 The expert acts on the raw state; each training environment records its own observation of it
-(spurious features, noise, identifier). Transitions are ``(x_t, a_t, x_{t+stride})``. The same
-seed gives the same dataset: episode seeds and observation noise come from ``SeedSequence([seed, env])``.
+(spurious features, noise, identifier). Transitions are ``(x_t, a_t, x_{t+stride})``, with the
+reward collected over those ``stride`` steps and whether the episode ended there by termination or
+by the time limit (truncation). The same seed gives the same dataset: episode seeds and observation
+noise come from ``SeedSequence([seed, env])``.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def _transitions(
 ) -> Transitions:
     stride = suite.stride
     columns: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("obs", "actions", "next_obs", "terminated", "t", "episode")
+        k: [] for k in ("obs", "actions", "next_obs", "terminated", "truncated", "rewards", "t", "episode")
     }
     for episode, trajectory in enumerate(trajectories):
         observations = env.observe(trajectory.states, rng)
@@ -60,6 +62,8 @@ def _transitions(
         columns["actions"].append(trajectory.actions[starts])
         columns["next_obs"].append(observations[ends])
         columns["terminated"].append((ends == length) & trajectory.terminated)
+        columns["truncated"].append((ends == length) & trajectory.truncated)
+        columns["rewards"].append(_stride_rewards(trajectory.rewards, starts, stride))
         columns["t"].append(starts)
         columns["episode"].append(np.full(len(starts), episode))
     n = sum(len(a) for a in columns["actions"])
@@ -68,12 +72,21 @@ def _transitions(
         actions=np.concatenate(columns["actions"]),
         next_obs=np.concatenate(columns["next_obs"]),
         terminated=np.concatenate(columns["terminated"]),
+        truncated=np.concatenate(columns["truncated"]),
+        rewards=np.concatenate(columns["rewards"]),
         env_ids=np.full(n, env_index),
         episode_ids=np.concatenate(columns["episode"]),
         timesteps=np.concatenate(columns["t"]),
         env_names=tuple(env_names),
         n_actions=suite.n_actions,
     )
+
+
+def _stride_rewards(rewards: np.ndarray, starts: np.ndarray, stride: int) -> np.ndarray:
+    """The reward summed over steps ``start .. start + stride - 1`` for each start (exact for stride 1)."""
+    if len(starts) == 0:  # an episode shorter than the stride: no window, no transition
+        return np.zeros(0)
+    return np.lib.stride_tricks.sliding_window_view(rewards, stride).sum(axis=1)[starts]
 
 
 def collect_to_dir(suite: ControlSuite, n_traj: int, seed: int, out: Path) -> Path:

@@ -4,7 +4,9 @@ A dataset directory holds ``manifest.json`` (schema version, suite, environment 
 spurious-feature parameters, expert, seeds, package versions) and one compressed ``<env>.npz`` per
 environment. Arrays are read with ``zipfile`` and ``numpy.lib.format`` and never unpickled; every
 problem with a dataset (a damaged archive, a wrong field, a manifest that does not match the arrays)
-is an ``IcilError`` naming the file and the field.
+is an ``IcilError`` naming the file and the field. Rewards and truncation flags are optional fields
+(datasets collected before icil kept them, and tables, have none); the manifest's ``optional_fields``
+lists the ones a dataset holds, and older icil versions read such a dataset without them.
 """
 
 from __future__ import annotations
@@ -41,6 +43,10 @@ _FIELDS: dict[str, tuple[type, int]] = {
     "episode_ids": (np.int32, 1),
     "timesteps": (np.int32, 1),
 }
+_OPTIONAL_FIELDS: dict[str, tuple[type, int]] = {
+    "rewards": (np.float32, 1),
+    "truncated": (np.bool_, 1),
+}
 
 
 @dataclass(frozen=True)
@@ -48,8 +54,11 @@ class Transitions:
     """Expert transitions ``(x_t, a_t, x_{t+stride})`` pooled over environments.
 
     ``env_ids[i]`` indexes ``env_names``; ``episode_ids`` are unique within an environment;
-    ``terminated[i]`` says that ``next_obs[i]`` is a terminal observation. Arrays are read-only
-    copies, validated on construction: a bad array raises ``IcilError`` naming the field. Integer
+    ``terminated[i]`` says that ``next_obs[i]`` is a terminal observation. The optional
+    ``rewards[i]`` is the reward collected from ``obs[i]`` to ``next_obs[i]`` and ``truncated[i]``
+    says that the episode was cut (a time limit) at ``next_obs[i]``; both are None where the source
+    had none (keyword-only). Arrays are read-only copies, validated on construction: a bad array
+    raises ``IcilError`` naming the field. Integer
     fields are range-checked before they are cast to int32, so no value wraps around. An
     environment may have no rows (``for_env`` and ``select`` make such subsets); callers that need
     every environment call ``require_every_env``.
@@ -65,20 +74,27 @@ class Transitions:
     env_names: tuple[str, ...]
     n_actions: int
     source: str = field(default="<memory>", compare=False)
+    rewards: np.ndarray | None = field(default=None, kw_only=True)
+    truncated: np.ndarray | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
-        raw = {name: self._field(name, dtype, ndim) for name, (dtype, ndim) in _FIELDS.items()}
+        kinds = {**_FIELDS, **{k: v for k, v in _OPTIONAL_FIELDS.items() if getattr(self, k) is not None}}
+        raw = {name: self._field(name, dtype, ndim) for name, (dtype, ndim) in kinds.items()}
         object.__setattr__(self, "env_names", tuple(self.env_names))
         object.__setattr__(self, "n_actions", self._n_actions())
         self._check_sizes(raw)
         self._check_ranges(raw)
-        for name, (dtype, _) in _FIELDS.items():
+        for name, (dtype, _) in kinds.items():
             with np.errstate(over="ignore"):  # floats beyond float32 become inf, refused just below
                 value = raw[name].astype(dtype, copy=True)
             value.setflags(write=False)
             object.__setattr__(self, name, value)
-        for name in ("obs", "next_obs"):
-            bad = ~np.isfinite(getattr(self, name)).all(axis=1)
+        for name in ("obs", "next_obs", "rewards"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            finite = np.isfinite(value)
+            bad = ~(finite.all(axis=1) if finite.ndim == 2 else finite)
             if bad.any():
                 raise IcilError(
                     f"{self.source}: field '{name}' has non-finite values in rows {_rows(bad)} "
@@ -163,11 +179,17 @@ class Transitions:
                 "every training environment needs demonstrations"
             )
 
+    @property
+    def optional_fields(self) -> tuple[str, ...]:
+        """The optional fields (``rewards``, ``truncated``) these transitions hold."""
+        return tuple(name for name in _OPTIONAL_FIELDS if getattr(self, name) is not None)
+
     def arrays(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name) for name in _FIELDS}
+        """Every array field, the optional ones included where present."""
+        return {name: getattr(self, name) for name in (*_FIELDS, *self.optional_fields)}
 
     def select(self, mask: np.ndarray) -> Transitions:
-        """The transitions where ``mask`` is true (same environment names)."""
+        """The transitions where ``mask`` is true (same environment names and fields)."""
         return Transitions(
             **{name: value[mask] for name, value in self.arrays().items()},
             env_names=self.env_names,
@@ -191,8 +213,13 @@ class Transitions:
                     f"cannot pool {part.source} (envs {part.env_names}, {part.n_actions} actions) with "
                     f"{first.source} (envs {first.env_names}, {first.n_actions} actions)"
                 )
+            if part.optional_fields != first.optional_fields:
+                raise IcilError(
+                    f"cannot pool {part.source} (optional fields {list(part.optional_fields)}) with "
+                    f"{first.source} (optional fields {list(first.optional_fields)})"
+                )
         return Transitions(
-            **{name: np.concatenate([p.arrays()[name] for p in parts]) for name in _FIELDS},
+            **{name: np.concatenate([p.arrays()[name] for p in parts]) for name in first.arrays()},
             env_names=first.env_names,
             n_actions=first.n_actions,
             source=first.source,
@@ -248,6 +275,7 @@ def save_dataset(path: Path, transitions: Transitions, manifest: Mapping[str, An
             "env_names": list(transitions.env_names),
             "n_actions": int(transitions.n_actions),
             "obs_dim": int(transitions.obs_dim),
+            "optional_fields": list(transitions.optional_fields),
             "files": files,
             "counts": {
                 name: int(c) for name, c in zip(transitions.env_names, transitions.env_counts(), strict=True)
@@ -331,6 +359,7 @@ class _ManifestFields:
     obs_dim: int
     files: dict[str, str]
     counts: dict[str, int] | None
+    optional_fields: tuple[str, ...]
 
     @classmethod
     def parse(cls, manifest: Mapping[str, Any], file: Path) -> _ManifestFields:
@@ -358,7 +387,20 @@ class _ManifestFields:
             obs_dim=json_int(manifest["obs_dim"], file, "obs_dim", 1),
             files=_manifest_files(manifest["files"], names, file),
             counts=_manifest_counts(manifest.get("counts"), names, file),
+            optional_fields=_manifest_optional_fields(manifest.get("optional_fields", []), file),
         )
+
+
+def _manifest_optional_fields(value: Any, file: Path) -> tuple[str, ...]:
+    """The optional fields every archive holds (absent in datasets made before icil kept them)."""
+    known = list(_OPTIONAL_FIELDS)
+    if (
+        not isinstance(value, list)
+        or not all(isinstance(name, str) and name in known for name in value)
+        or len(set(value)) != len(value)
+    ):
+        raise IcilError(f"{file}: field 'optional_fields' must list some of {known}, got {value!r}")
+    return tuple(name for name in known if name in value)
 
 
 def _manifest_files(files: Any, names: list[str], file: Path) -> dict[str, str]:
@@ -398,7 +440,7 @@ def _manifest_counts(counts: Any, names: list[str], file: Path) -> dict[str, int
 def _load_env_file(file: Path, index: int, manifest: _ManifestFields) -> Transitions:
     if not file.is_file():
         raise IcilError(f"{file}: file not found (listed in {MANIFEST})")
-    arrays = read_npz(file, tuple(_FIELDS))
+    arrays = read_npz(file, (*_FIELDS, *manifest.optional_fields))
     obs = arrays["obs"]
     if obs.ndim != 2 or obs.shape[1] != manifest.obs_dim:
         raise IcilError(

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
+from icil.envs.box2d import require_box2d
 from icil.workers import WorkerProcess, available_cores, serve
 
 Step = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -114,6 +115,7 @@ class EnvBank:
     """``count`` separate environments of ``gym_id``, stepped over ``workers`` processes, this one included."""
 
     def __init__(self, gym_id: str, count: int, workers: int | None = None) -> None:
+        require_box2d(gym_id)  # a missing Box2D is one error here, not one per worker
         workers = min(available_cores() if workers is None else workers, count)
         self.count = count
         self.local = _Envs(gym_id, count) if workers <= 1 else None

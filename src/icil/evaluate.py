@@ -4,7 +4,8 @@
 all runs in lockstep. Run ``i`` (seed ``s_i``) meets its own test environment
 ``suite.test_env(s_i)``, and its episodes and observation noise are seeded from ``s_i`` alone. One row per run and
 environment: raw and normalized return, and the fraction of steps where the policy took the
-expert's action on the raw state (the official code's "action match").
+expert's action on the raw state (the official code's "action match"). ``evaluate_act`` scores any
+action function (a stable-baselines3 model, say) the same way, as the run of one seed.
 """
 
 from __future__ import annotations
@@ -15,11 +16,12 @@ import numpy as np
 import pandas as pd
 
 from icil.data import Transitions
+from icil.errors import IcilError
 from icil.experts import load_expert
 from icil.metrics import action_matching
 from icil.policy import Policy
-from icil.rollout import EpisodeGroup, run_episode_groups
-from icil.suites import ControlSuite
+from icil.rollout import ActFn, EpisodeGroup, GroupActFn, run_episode_groups
+from icil.suites import ControlSuite, get_suite
 
 DEFAULT_EPISODES = 300
 EVAL_SEED_OFFSET = 10_000_000  # keeps evaluation episodes apart from the demonstrations' episodes
@@ -32,19 +34,73 @@ def evaluate_policy(
     episodes: int = DEFAULT_EPISODES,
 ) -> pd.DataFrame:
     """Returns of each run's policy in each environment, one row per (run, environment)."""
+    return _evaluate(policy.act, policy.seeds, suite, envs, episodes)
+
+
+def evaluate_act(
+    act: ActFn,
+    suite: ControlSuite | str,
+    envs: Sequence[str] = ("train0", "test"),
+    episodes: int = DEFAULT_EPISODES,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Returns of any action function, scored as ``evaluate_policy`` scores a policy of one run seeded ``seed``.
+
+    ``act`` maps observations ``(n, obs_dim)`` (float32, the suite's layout) to integer actions
+    ``(n,)``; e.g. a stable-baselines3 model's ``lambda obs: model.predict(obs, deterministic=True)[0]``.
+    It meets the same episodes, observation noise and test environment as run seed ``seed`` of a
+    policy, so the rows (one per environment) compare with ``evaluate_policy``'s.
+    """
+    chosen = get_suite(suite) if isinstance(suite, str) else suite
+    if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
+        raise IcilError(f"seed must be a non-negative integer, got {seed!r}")
+
+    def act_for_one_run(obs: np.ndarray) -> np.ndarray:
+        return _checked_actions(act(obs[0]), len(obs[0]), chosen)[None]
+
+    return _evaluate(act_for_one_run, (int(seed),), chosen, envs, episodes)
+
+
+def _checked_actions(actions: object, n: int, suite: ControlSuite) -> np.ndarray:
+    """``actions`` as ``(n,)`` integers in ``0 .. n_actions - 1``, or an error saying what ``act`` returned."""
+    actions = np.asarray(actions)
+    if actions.shape != (n,):
+        raise IcilError(
+            f"the action function returned shape {actions.shape} for {n} observations; "
+            f"it must return one integer action per observation, shape ({n},)"
+        )
+    wrong = ~np.isin(actions, np.arange(suite.n_actions))
+    if wrong.any():
+        raise IcilError(
+            f"the action function returned action {actions[wrong][0].item()!r}; suite {suite.name} "
+            f"has actions 0 to {suite.n_actions - 1}"
+        )
+    return actions.astype(np.int64)
+
+
+def _evaluate(
+    act: GroupActFn,
+    seeds: Sequence[int],
+    suite: ControlSuite,
+    envs: Sequence[str],
+    episodes: int,
+) -> pd.DataFrame:
+    """Rows of ``evaluate_policy`` for ``act``, which acts for every run (seed) at once."""
+    if episodes < 1:
+        raise IcilError(f"episodes must be at least 1, got {episodes}")
     expert = load_expert(suite.name)
     rows = []
     for env_name in envs:
-        features = [suite.env(env_name, seed) for seed in policy.seeds]
+        features = [suite.env(env_name, seed) for seed in seeds]
         groups = []
-        for seed, run_features in zip(policy.seeds, features, strict=True):
+        for seed, run_features in zip(seeds, features, strict=True):
             episode_seed, noise_seed = np.random.SeedSequence([seed, EVAL_SEED_OFFSET]).generate_state(2)
             rng = np.random.default_rng(noise_seed)
             observe = lambda states, f=run_features, rng=rng: f.observe(states, rng)  # noqa: E731
             groups.append(EpisodeGroup(int(episode_seed % EVAL_SEED_OFFSET), observe))
         # every run's episodes advance together: one policy call per step for all runs
-        results = run_episode_groups(suite.gym_id, policy.act, episodes, groups, reference_act=expert.act)
-        for run, (seed, result) in enumerate(zip(policy.seeds, results, strict=True)):
+        results = run_episode_groups(suite.gym_id, act, episodes, groups, reference_act=expert.act)
+        for run, (seed, result) in enumerate(zip(seeds, results, strict=True)):
             rows.append(
                 {
                     "run": run,

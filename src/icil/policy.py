@@ -64,10 +64,62 @@ class Policy:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Greedy actions ``(runs, n)``: the argmax of the logits."""
+        if np.ndim(obs) == 1:
+            raise IcilError(
+                f"act takes a batch of observations (n, {self.method.spec.obs_dim}) for every run, got one "
+                f"observation of shape {np.shape(obs)}: use predict(obs, run=...) for one observation"
+            )
         return self.logits(obs).argmax(axis=-1)
+
+    def predict(self, obs: np.ndarray, run: int = 0) -> np.ndarray:
+        """Action probabilities (softmax of the logits) of run ``run``: ``(A,)`` for one observation
+        ``(d,)``, ``(n, A)`` for a batch ``(n, d)``."""
+        index = self.check_run(run)
+        batch = self._checked_observations(obs)
+        logits = self.run(index).logits(batch.reshape(-1, batch.shape[-1]))[0].astype(np.float64)
+        probabilities = np.exp(logits - logits.max(axis=-1, keepdims=True))
+        probabilities /= probabilities.sum(axis=-1, keepdims=True)
+        return probabilities.reshape(*batch.shape[:-1], self.method.spec.n_actions)
+
+    def check_run(self, run: int) -> int:
+        """``run`` if it indexes one of the policy's runs (0 to ``n_runs - 1``)."""
+        if isinstance(run, bool) or not isinstance(run, int | np.integer) or not 0 <= run < self.n_runs:
+            raise IcilError(
+                f"run {run!r} is out of range: the policy {self.source} has {self.n_runs} run(s), "
+                f"numbered 0 to {self.n_runs - 1}"
+            )
+        return int(run)
+
+    def _checked_observations(self, obs: np.ndarray) -> np.ndarray:
+        """``obs`` as float32 ``(d,)`` or ``(n, d)``, finite, with the policy's observation size."""
+        expected = self.method.spec.obs_dim
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):  # too large for float32: refused below
+                values = np.asarray(obs, dtype=np.float32)
+        except (TypeError, ValueError) as error:
+            raise IcilError(f"observations must be numbers ({one_line(error)})") from None
+        if values.ndim not in (1, 2):
+            raise IcilError(
+                f"observations of shape {values.shape}: give one observation ({expected},) "
+                f"or a batch (n, {expected})"
+            )
+        if values.shape[-1] != expected:
+            raise IcilError(
+                f"observations have {values.shape[-1]} features; the policy {self.source} expects "
+                f"{expected} (the size of the observations it was trained on)"
+            )
+        finite = np.isfinite(values).reshape(-1, expected).all(axis=1)
+        if not finite.all():
+            rows = ", ".join(str(r) for r in np.flatnonzero(~finite)[:10])
+            raise IcilError(
+                f"observations have non-finite values (NaN, inf, or beyond the float32 range) in row(s) "
+                f"{rows} (numbered from 0)"
+            )
+        return values
 
     def run(self, index: int) -> Policy:
         """The policy of one run."""
+        index = self.check_run(index)
         params = jax.tree.map(lambda x: x[index : index + 1], self.params)
         return Policy(self.method, params, (self.seeds[index],), self.info, self.source)
 

@@ -19,7 +19,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from icil.algorithms.base import FitResult, Method, fit
+from icil.algorithms.base import FitResult, HistoryHook, Method, StateHook, fit
 from icil.data import Transitions
 
 CHUNK_STEPS = 500
@@ -31,9 +31,15 @@ def _metrics_text(metrics: dict[str, float]) -> str:
 
 
 def fit_with_progress(
-    learner: Method, datasets: Sequence[Transitions], seeds: Sequence[int], console: Console | None = None
+    learner: Method,
+    datasets: Sequence[Transitions],
+    seeds: Sequence[int],
+    console: Console | None = None,
+    on_state: StateHook | None = None,
+    on_history: HistoryHook | None = None,
 ) -> FitResult:
-    """``icil.algorithms.fit`` with a progress bar per phase and the last chunk's metrics."""
+    """``icil.algorithms.fit`` with a progress bar per phase and the last chunk's metrics
+    (``on_state`` and ``on_history`` are passed on to ``fit``)."""
     console = console or Console()
     with Progress(
         TextColumn("{task.description}"),
@@ -58,7 +64,15 @@ def fit_with_progress(
                 logged[phase] = time.monotonic()
                 console.print(f"{description}: {done}/{total} {_metrics_text(metrics)}", highlight=False)
 
-        return fit(learner, datasets, seeds, chunk_steps=CHUNK_STEPS, on_chunk=on_chunk)
+        return fit(
+            learner,
+            datasets,
+            seeds,
+            chunk_steps=CHUNK_STEPS,
+            on_chunk=on_chunk,
+            on_state=on_state,
+            on_history=on_history,
+        )
 
 
 class _CellReporter:

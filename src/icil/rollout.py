@@ -16,6 +16,7 @@ import numpy as np
 
 from icil.env_pool import EnvBank
 from icil.envs.acrobot import AcrobotVectorEnv
+from icil.envs.box2d import require_box2d
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 """Maps a batch of observations ``(n, d)`` to integer actions ``(n,)``."""
@@ -210,11 +211,16 @@ def random_policy(n_actions: int, seed: int) -> ActFn:
 
 @dataclass(frozen=True)
 class Trajectory:
-    """One episode: raw states ``(T + 1, d)`` (the last is the final state), actions ``(T,)``."""
+    """One episode: raw states ``(T + 1, d)`` (the last is the final state), actions and rewards ``(T,)``.
+
+    ``terminated``: the final state is terminal; ``truncated``: the episode was cut by the time limit.
+    """
 
     states: np.ndarray
     actions: np.ndarray
+    rewards: np.ndarray
     terminated: bool
+    truncated: bool
 
     @property
     def length(self) -> int:
@@ -227,25 +233,38 @@ def record_episodes(gym_id: str, act: ActFn, n_episodes: int, seed: int) -> list
     Sub-environments are seeded one by one, so the first ``n`` episodes are the same whatever
     ``n_episodes`` is (a dataset of 5 trajectories is the first 5 of the one of 10).
     """
+    require_box2d(gym_id)
     env = gym.make_vec(gym_id, num_envs=n_episodes, vectorization_mode="sync")
     try:
         states, _ = env.reset(seed=seed)
         history_states = [[s] for s in states]
         history_actions: list[list[int]] = [[] for _ in range(n_episodes)]
+        history_rewards: list[list[float]] = [[] for _ in range(n_episodes)]
         terminated_at = np.zeros(n_episodes, dtype=bool)
+        truncated_at = np.zeros(n_episodes, dtype=bool)
         running = np.ones(n_episodes, dtype=bool)
         while running.any():
             actions = np.asarray(act(states)).astype(np.int64)
-            next_states, _, terminated, truncated, _ = env.step(actions)
+            next_states, rewards, terminated, truncated, _ = env.step(actions)
             for i in np.flatnonzero(running):
                 history_actions[i].append(int(actions[i]))
+                history_rewards[i].append(float(rewards[i]))
                 history_states[i].append(next_states[i])
             terminated_at |= running & terminated
+            truncated_at |= running & truncated
             running &= ~(terminated | truncated)
             states = next_states
     finally:
         env.close()
     return [
-        Trajectory(np.asarray(s, dtype=np.float64), np.asarray(a, dtype=np.int64), bool(t))
-        for s, a, t in zip(history_states, history_actions, terminated_at, strict=True)
+        Trajectory(
+            np.asarray(s, dtype=np.float64),
+            np.asarray(a, dtype=np.int64),
+            np.asarray(r, dtype=np.float64),
+            bool(term),
+            bool(trunc),
+        )
+        for s, a, r, term, trunc in zip(
+            history_states, history_actions, history_rewards, terminated_at, truncated_at, strict=True
+        )
     ]

@@ -16,6 +16,9 @@ from icil.envs.spurious import SpuriousFeatures
 from icil.errors import IcilError
 
 PROTOCOLS = ("paper", "official")
+TEST_FACTORS = ("uniform", "eigenvectors")
+"""How a run's test environment draws its spurious factors: the paper's ``m ~ U(-1, 1)^k`` or the
+official code's mixing matrix (eigenvectors of ``sym(U(0, 1)^{3x3}) + 3I``, k = 3)."""
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,9 @@ class ControlSuite:
     include_id: bool = True
     stride: int = 1
     protocol: str = "paper"
+    test_factors: str = "uniform"
+    """``eigenvectors`` with the paper protocol changes only the test factors (the id stays 2);
+    the official protocol always uses them."""
 
     def __post_init__(self) -> None:
         if self.name not in TASKS:
@@ -58,6 +64,16 @@ class ControlSuite:
             raise IcilError(f"unknown protocol '{self.protocol}'; choose one of: {', '.join(PROTOCOLS)}")
         if self.protocol == "official" and (self.name != "cartpole" or self.n_spurious != 3):
             raise IcilError("the official protocol is defined for CartPole with 3 spurious variables only")
+        if self.test_factors not in TEST_FACTORS:
+            raise IcilError(
+                f"unknown test_factors '{self.test_factors}'; choose one of: {', '.join(TEST_FACTORS)}"
+            )
+        if self.protocol == "official" and self.test_factors != "eigenvectors":
+            object.__setattr__(self, "test_factors", "eigenvectors")
+        if self.test_factors == "eigenvectors" and self.n_spurious != 3:
+            raise IcilError(
+                f"suite {self.name}: eigenvector test factors mix 3 spurious variables, got n_spurious={self.n_spurious}"
+            )
 
     @property
     def task(self) -> TaskInfo:
@@ -95,11 +111,11 @@ class ControlSuite:
     def test_env(self, seed: int) -> SpuriousFeatures:
         """The test environment of the run with this seed (its own spurious factors)."""
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7E57]))
-        if self.protocol == "official":
+        if self.test_factors == "eigenvectors":
             # Official code: eigenvectors of sym(U(0,1)^{3x3}) + 3I, environment id 3.
             a = rng.uniform(0.0, 1.0, size=(3, 3))
             factors = np.linalg.eig((a + a.T) / 2 + 3 * np.eye(3))[1]
-            id_value = 3.0
+            id_value = 3.0 if self.protocol == "official" else 2.0
         else:
             factors = rng.uniform(-1.0, 1.0, size=self.n_spurious)
             id_value = 2.0
@@ -133,6 +149,12 @@ class ControlSuite:
             "include_id": self.include_id,
             "stride": self.stride,
             "protocol": self.protocol,
+            # only when set, so that stored suites (and config hashes) from before it stay the same
+            **(
+                {"test_factors": self.test_factors}
+                if self.test_factors != "uniform" and self.protocol != "official"
+                else {}
+            ),
         }
 
 
@@ -142,11 +164,19 @@ def get_suite(
     include_id: bool = True,
     stride: int | None = None,
     protocol: str = "paper",
+    test_factors: str = "uniform",
 ) -> ControlSuite:
     """A suite by name; ``protocol="official"`` is the official code's CartPole set-up (stride 5)."""
     if stride is None:
         stride = 5 if protocol == "official" else 1
-    return ControlSuite(name, n_spurious=n_spurious, include_id=include_id, stride=stride, protocol=protocol)
+    return ControlSuite(
+        name,
+        n_spurious=n_spurious,
+        include_id=include_id,
+        stride=stride,
+        protocol=protocol,
+        test_factors=test_factors,
+    )
 
 
 def suite_from_json(values: dict) -> ControlSuite:

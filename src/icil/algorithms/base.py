@@ -280,6 +280,10 @@ ProgressHook = Callable[[str, int, int, dict[str, float]], None]
 StateHook = Callable[[str, int, State], None]
 """Called after each chunk with (phase name, steps done, the states of every run, run axis first)."""
 
+HistoryHook = Callable[[dict[str, Any]], None]
+"""Called after each chunk (after ``on_chunk`` and ``on_state``) with its ``FitResult.history``
+entry: ``phase``, ``step`` and every metric as a list over the runs."""
+
 
 RUNS_PER_PROGRAM = 5
 """Runs vmapped together in one program; a cell's runs are cut into groups of this size.
@@ -298,10 +302,12 @@ def fit(
     chunk_steps: int = 1000,
     on_chunk: ProgressHook | None = None,
     on_state: StateHook | None = None,
+    on_history: HistoryHook | None = None,
 ) -> FitResult:
     """Train ``len(seeds)`` runs, run ``i`` on ``datasets[i]`` (or all on one dataset).
 
-    ``on_state`` sees the trained states after every chunk (to score a held-out split, say).
+    ``on_state`` sees the trained states after every chunk (to score a held-out split, say);
+    ``on_history`` sees every run's metrics of each chunk as it ends (to log them live, say).
 
     The runs are cut into groups of ``min(RUNS_PER_PROGRAM, len(seeds))`` (the last one padded with
     copies of the last run, dropped at the end); each group trains as one ``jit(vmap(scan))``
@@ -341,17 +347,17 @@ def fit(
                 chunk_steps,
                 pool,
                 history,
-                on_chunk,
-                on_state,
+                (on_chunk, on_state, on_history),
                 len(seeds),
             )
             seconds[phase.name] = time.perf_counter() - started
     state = _joined_state(groups, len(seeds))
-    for entry in history:
-        for name, values in entry.items():
-            if isinstance(values, list):
-                entry[name] = values[: len(seeds)]
-    return FitResult(state=state, history=history, seconds=seconds)
+    return FitResult(state=state, history=[_without_padding(e, len(seeds)) for e in history], seconds=seconds)
+
+
+def _without_padding(entry: dict[str, Any], n_runs: int) -> dict[str, Any]:
+    """A history entry with the metrics of the padding runs (copies of the last run) dropped."""
+    return {name: values[:n_runs] if isinstance(values, list) else values for name, values in entry.items()}
 
 
 def run_devices(n_groups: int) -> list[jax.Device]:
@@ -417,8 +423,7 @@ def _run_phase(
     chunk_steps: int,
     pool: ThreadPoolExecutor,
     history: list[dict[str, Any]],
-    on_chunk: ProgressHook | None,
-    on_state: StateHook | None,
+    hooks: tuple[ProgressHook | None, StateHook | None, HistoryHook | None],
     n_runs: int,
 ) -> list[Group]:
     """Each chunk runs on every device at once: one thread per device runs that device's groups.
@@ -426,6 +431,7 @@ def _run_phase(
     (XLA's CPU client runs the parts of one multi-device program one after another; threads that
     each wait on their own device's program run side by side, the GIL released while they wait.)
     """
+    on_chunk, on_state, on_history = hooks
     chunk = min(chunk_steps, phase.steps)
     done = 0
     while done < phase.steps:
@@ -441,6 +447,8 @@ def _run_phase(
             on_chunk(phase.name, done, phase.steps, {k: float(v[0]) for k, v in means.items()})
         if on_state is not None:
             on_state(phase.name, done, _joined_state(groups, n_runs))
+        if on_history is not None:
+            on_history(_without_padding(history[-1], n_runs))
     return groups
 
 

@@ -58,6 +58,8 @@ from icil.algorithms.train_state import TrainState
 from icil.errors import IcilError
 
 QUIRKS = ("paper", "official")
+DYN_SCALES = ("raw", "standardized")
+MIN_DYN_VARIANCE = 1e-3  # a dimension that barely moves in a batch is not weighted more than 1/1e-3
 
 sg = jax.lax.stop_gradient
 
@@ -83,6 +85,9 @@ class ICILConfig(MethodConfig):
     use_mi: bool = True
     use_energy: bool = True
     quirks: str = "paper"
+    dyn_scale: str = "raw"
+    """``standardized`` divides each dimension of L_dyn's squared error by its variance in the batch,
+    so that a spurious copy with a large spread does not outweigh the rest (not in the paper)."""
     gumbel_temperature: float = 1.0
     ebm_steps: int = 1000
     ebm_batch_size: int = 64
@@ -98,6 +103,10 @@ class ICILConfig(MethodConfig):
         super().__post_init__()
         if self.quirks not in QUIRKS:
             raise IcilError(f"config field 'quirks' must be one of {', '.join(QUIRKS)}, got {self.quirks!r}")
+        if self.dyn_scale not in DYN_SCALES:
+            raise IcilError(
+                f"config field 'dyn_scale' must be one of {', '.join(DYN_SCALES)}, got {self.dyn_scale!r}"
+            )
         for name in ("rep_size", "ebm_steps", "ebm_batch_size", "ebm_chain_steps", "ebm_buffer_size"):
             if getattr(self, name) < 1:
                 raise IcilError(f"config field '{name}' must be at least 1, got {getattr(self, name)}")
@@ -155,10 +164,15 @@ def env_classifier_loss(env_logits: jax.Array, env_ids: jax.Array) -> jax.Array:
     return optax.softmax_cross_entropy_with_integer_labels(env_logits, env_ids).mean()
 
 
-def dynamics_loss(next_obs: jax.Array, predicted: jax.Array, per_element_mean: bool = False) -> jax.Array:
+def dynamics_loss(
+    next_obs: jax.Array, predicted: jax.Array, per_element_mean: bool = False, standardized: bool = False
+) -> jax.Array:
     """L_dyn = 1/N sum_i || x_{i+1} - psi(g_s(phi(x_i), a_i), g_eta^{e_i}(mu^{e_i}(x_i), a_i)) ||^2
-    (paper eq. 2, Algorithm 2). ``per_element_mean`` also averages over dimensions (``nn.MSELoss``)."""
+    (paper eq. 2, Algorithm 2). ``per_element_mean`` also averages over dimensions (``nn.MSELoss``);
+    ``standardized`` divides dimension j by Var_batch(x_{t+1, j}) (at least ``MIN_DYN_VARIANCE``)."""
     squared = (next_obs - predicted) ** 2
+    if standardized:
+        squared = squared / sg(jnp.maximum(next_obs.var(axis=0), MIN_DYN_VARIANCE))
     return squared.mean() if per_element_mean else squared.sum(axis=-1).mean()
 
 
@@ -361,7 +375,12 @@ class ICIL(Method):
             self.g_eta, nets["g_eta"], jnp.concatenate([eta, a_onehot], axis=-1), env_ids
         )
         x_next = self.psi.apply(nets["psi"], jnp.concatenate([s_next, eta_next], axis=-1))
-        l_dyn = dynamics_loss(batch.next_obs, x_next, per_element_mean=cfg.official)
+        l_dyn = dynamics_loss(
+            batch.next_obs,
+            x_next,
+            per_element_mean=cfg.official,
+            standardized=cfg.dyn_scale == "standardized",
+        )
 
         # L_mi: phi and mu^e descend it, T ascends it (on stop-gradient reps when switched off).
         mi_grad = cfg.use_mi and not cfg.official

@@ -26,11 +26,21 @@ source data, an "hour" in the paper's wording). The observation at step t is
 
     [covariates(t-3), covariates(t-2), covariates(t-1), covariates(t), spurious(t)]
 
-(steps before admission are zeros; 4 x 47 + 20 = 208 dimensions). Spurious feature j of hospital e at
-step t equals the spurious target of the clinician's action with probability ``p_e`` and otherwise its
-complement (``otherwise="complement"``, the paper's set-up) or an independent Bernoulli draw at the
-hospital's base rate of the target (``otherwise="random"``). The target is the binary action itself, and
-the vasopressor indicator when ``action="full"`` (so the same features mislead both set-ups).
+(steps before admission are zeros; 4 x 47 + 20 = 208 dimensions). The paper's sentence on how the
+spurious features are drawn reads several ways; ``spurious_mechanism`` names each (``p_e`` is hospital
+e's agreement probability):
+
+- ``complement`` (the default, the set-up so far): feature j at step t equals the spurious target of
+  the clinician's action with probability ``p_e``, independently for each feature, and otherwise its
+  complement;
+- ``random``: equal to the target with probability ``p_e``, otherwise an independent Bernoulli draw at
+  the hospital's base rate of the target;
+- ``shared``: one ``complement`` draw per step, copied into all k features (the information of one
+  feature, however many columns carry it).
+
+The target is the binary action itself, and the vasopressor indicator when ``action="full"`` (so the
+same features mislead both set-ups). Stored suites that name the old option ``otherwise``
+(complement | random) read as the same mechanism.
 ``next_obs`` is the observation at step t+1; at the end of a stay (death or discharge) it is the window
 shifted by one with a zero frame and zero spurious features, and ``terminated`` is true. This is exactly
 the history construction of :func:`icil.tabular.history_observations`, so writing cohorts out with
@@ -54,7 +64,10 @@ from icil.errors import IcilError
 
 SUITE_NAME = "icu-hospitals"
 ACTIONS = ("vasopressor", "full")
-OTHERWISE = ("complement", "random")
+SPURIOUS_MECHANISMS = ("complement", "random", "shared")
+LEGACY_OTHERWISE = ("complement", "random")
+"""Values of the option ``otherwise`` that suites stored before ``spurious_mechanism`` carry."""
+COLUMN_SUBSETS = ("covariates", "spurious")
 N_LEVELS = 5
 N_FULL_ACTIONS = N_LEVELS * N_LEVELS
 FIRST_TERMINAL_STATE = 713  # 713 death, 714 survival, 715 absorbing (unreachable)
@@ -204,7 +217,7 @@ class ClinicalSuite:
     train_p: tuple[float, ...] = (0.1, 0.2)
     test_p: float = 0.8
     action: str = "vasopressor"
-    otherwise: str = "complement"
+    spurious_mechanism: str = "complement"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train_p", tuple(float(p) for p in np.atleast_1d(self.train_p)))
@@ -229,9 +242,10 @@ class ClinicalSuite:
             raise IcilError(
                 f"suite {self.name}: unknown action '{self.action}'; choose one of: {', '.join(ACTIONS)}"
             )
-        if self.otherwise not in OTHERWISE:
+        if self.spurious_mechanism not in SPURIOUS_MECHANISMS:
             raise IcilError(
-                f"suite {self.name}: unknown otherwise '{self.otherwise}'; choose one of: {', '.join(OTHERWISE)}"
+                f"suite {self.name}: unknown spurious_mechanism '{self.spurious_mechanism}'; "
+                f"choose one of: {', '.join(SPURIOUS_MECHANISMS)}"
             )
 
     @property
@@ -266,6 +280,15 @@ class ClinicalSuite:
     @property
     def spurious_names(self) -> tuple[str, ...]:
         return tuple(f"spurious_{j:02d}" for j in range(self.n_spurious))
+
+    def feature_columns(self, subset: str) -> np.ndarray:
+        """Indices of the observation columns of ``subset``: ``covariates`` (every lag) or ``spurious``."""
+        n_covariates = self.history * N_COVARIATES
+        if subset == "covariates":
+            return np.arange(n_covariates)
+        if subset == "spurious":
+            return np.arange(n_covariates, self.obs_dim)
+        raise IcilError(f"unknown column subset '{subset}'; choose one of: {', '.join(COLUMN_SUBSETS)}")
 
     @property
     def feature_names(self) -> tuple[str, ...]:
@@ -322,10 +345,15 @@ class ClinicalSuite:
         return transitions, self.clinician_probabilities(states)
 
     def _spurious(self, target: np.ndarray, rng: np.random.Generator, p: float) -> np.ndarray:
+        column = target[:, None].astype(bool)
+        if self.spurious_mechanism == "shared":
+            # one draw per step, the same value in every column
+            agree = rng.random((len(target), 1)) < p
+            shared = np.where(agree, column, ~column)
+            return np.repeat(shared, self.n_spurious, axis=1).astype(np.float32)
         shape = (len(target), self.n_spurious)
         agree = rng.random(shape) < p
-        column = target[:, None].astype(bool)
-        if self.otherwise == "complement":
+        if self.spurious_mechanism == "complement":
             other = ~column
         else:
             base_rate = float(target.mean()) if len(target) else 0.0
@@ -419,7 +447,9 @@ def _draw(cdf: np.ndarray, uniforms: np.ndarray, rows: np.ndarray | None = None)
 
 def get_clinical_suite(**options: Any) -> ClinicalSuite:
     """The ``icu-hospitals`` suite with options (``n_patients``, ``history``, ``n_spurious``,
-    ``train_p``, ``test_p``, ``action`` = vasopressor | full, ``otherwise`` = complement | random)."""
+    ``train_p``, ``test_p``, ``action`` = vasopressor | full, ``spurious_mechanism`` = complement |
+    random | shared). The old option ``otherwise`` (complement | random) is read as the mechanism."""
+    options = _with_legacy_otherwise(options)
     valid = {f.name for f in fields(ClinicalSuite)}
     unknown = sorted(set(options) - valid)
     if unknown:
@@ -429,6 +459,29 @@ def get_clinical_suite(**options: Any) -> ClinicalSuite:
     return ClinicalSuite(**options)
 
 
+def _with_legacy_otherwise(options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` with the old ``otherwise`` (manifests and policies stored before
+    ``spurious_mechanism``) renamed; both at once must agree."""
+    if "otherwise" not in options:
+        return options
+    options = dict(options)
+    otherwise = options.pop("otherwise")
+    if otherwise not in LEGACY_OTHERWISE:
+        raise IcilError(
+            f"suite {SUITE_NAME}: unknown otherwise '{otherwise}' (the old name of spurious_mechanism); "
+            f"choose one of: {', '.join(LEGACY_OTHERWISE)}, or spurious_mechanism = "
+            f"{' | '.join(SPURIOUS_MECHANISMS)}"
+        )
+    mechanism = options.setdefault("spurious_mechanism", otherwise)
+    if mechanism != otherwise:
+        raise IcilError(
+            f"suite {SUITE_NAME}: otherwise '{otherwise}' and spurious_mechanism '{mechanism}' disagree; "
+            "give spurious_mechanism only"
+        )
+    return options
+
+
 def clinical_suite_from_json(values: dict[str, Any]) -> ClinicalSuite:
-    """The suite described by ``ClinicalSuite.to_json`` (as stored in manifests)."""
+    """The suite described by ``ClinicalSuite.to_json`` (as stored in manifests and policies,
+    including those written with the old option ``otherwise``)."""
     return get_clinical_suite(**values)

@@ -82,7 +82,12 @@ class SpuriousFeatures:
 
 
 class SpuriousObservation(gym.ObservationWrapper):
-    """A gymnasium wrapper showing ``features.observe(s)``; the raw state is in ``info["raw_state"]``."""
+    """A gymnasium wrapper showing ``features.observe(s)``; the raw state is in ``info["raw_state"]``.
+
+    The observation noise is drawn from a generator seeded by ``seed``, and reseeded by every
+    ``reset(seed=r)`` from ``SeedSequence([seed, r])``, so a seeded reset fixes the episode and its
+    noise alike (what ``gymnasium.utils.env_checker.check_env`` asks of an environment).
+    """
 
     def __init__(self, env: gym.Env, features: SpuriousFeatures, seed: int) -> None:
         super().__init__(env)
@@ -92,6 +97,7 @@ class SpuriousObservation(gym.ObservationWrapper):
                 f"{env.spec.id if env.spec else env} has {env.observation_space.shape}"
             )
         self.features = features
+        self.noise_seed = seed
         self.rng = np.random.default_rng(seed)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (features.obs_dim,), np.float32)
         self._raw_state: np.ndarray | None = None
@@ -100,8 +106,10 @@ class SpuriousObservation(gym.ObservationWrapper):
         self._raw_state = np.asarray(observation)
         return self.features.observe(self._raw_state[None], self.rng)[0]
 
-    def reset(self, **kwargs):
-        obs, info = super().reset(**kwargs)
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        if seed is not None:
+            self.rng = np.random.default_rng(np.random.SeedSequence([self.noise_seed, seed]))
+        obs, info = super().reset(seed=seed, options=options)
         return obs, {**info, "raw_state": self._raw_state}
 
     def step(self, action):

@@ -8,10 +8,16 @@ spurious variables k.
 A table with model-selection rows (``selection`` train-val or oracle) gets one figure and section
 per selection; the paper-default rows of ``<experiment>`` are drawn beside ``<experiment>-selected``
 when both tables are under the folder reported.
+
+Learning curves (from the table's ``curves/``, where its cells recorded them):
+``learning_curves_<suite>_N<n>_k<k>.png``, a panel per logged metric (loss terms, accuracies,
+held-out scores) against updates, a line per method, mean ± standard error over runs.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from io import BytesIO
 from pathlib import Path
 
@@ -23,9 +29,11 @@ import numpy as np
 import pandas as pd
 
 from icil.errors import IcilError
+from icil.experiments.curves import cumulative_steps, read_curves
 from icil.experiments.results_table import read_results
 from icil.experiments.selection import LABELS
 from icil.io import atomic_write, check_name, resolve_inside
+from icil.metrics import INTERVAL_NAMES
 
 FIGURE_NAMES = {
     "figure3": "figure3",
@@ -41,7 +49,13 @@ SELECTION_TITLES = {
     "oracle": " (test-env oracle, upper bound)",
 }
 METRICS = ("acc", "auc", "apr")
-DISPLAY = {"valuedice": "VDICE", "valuedice-irm": "VDICE-IRM", "clinician": "Clinicians (ceiling)"}
+DISPLAY = {
+    "valuedice": "VDICE",
+    "valuedice-irm": "VDICE-IRM",
+    "clinician": "Clinicians (ceiling)",
+    "covariates-only": "Covariates only (reference)",
+    "spurious-only": "Spurious only (reference)",
+}
 
 
 def _name(method: str) -> str:
@@ -111,13 +125,17 @@ def _lines(axis, table: pd.DataFrame, x: str, series: str, label=lambda s: s) ->
 
 
 def draw(
-    frame: pd.DataFrame, out_dir: Path, root: Path | None = None, beside: pd.DataFrame | None = None
+    frame: pd.DataFrame,
+    out_dir: Path,
+    root: Path | None = None,
+    beside: pd.DataFrame | None = None,
+    curve_figures: Sequence[Path] = (),
 ) -> list[Path]:
     """Draw the figure of each experiment in ``frame`` and write ``report.md``; returns the files.
 
     Every file is written inside ``root`` (default ``out_dir``): the names come from the table.
     ``beside`` (paper-default rows from another table) is drawn with ``frame`` but not counted in
-    its failed cells or timings.
+    its failed cells or timings; ``curve_figures`` (learning curves already drawn) are listed.
     """
     out_dir = Path(out_dir)
     root = out_dir if root is None else Path(root)
@@ -136,9 +154,18 @@ def draw(
             written.append(path)
     failed = frame[frame["status"] == "failed"]
     report = ["# Results", ""]
-    if set(frame["experiment"]) - {"table2"}:
+    if any(_kind(e) != "table2" for e in set(frame["experiment"])):
         report += ["Normalized return: 1 = expert, 0 = random policy; mean ± standard error over runs.", ""]
     report += sections
+    if curve_figures:
+        report += [
+            "## Learning curves",
+            "",
+            "Per chunk of updates, mean ± standard error over runs (a searched cell: each run's selected config).",
+            "",
+            *[f"- [{_md(path.name)}]({path.name})" for path in curve_figures],
+            "",
+        ]
     if not failed.empty:
         report += [
             "## Failed cells",
@@ -189,7 +216,10 @@ def _markdown(table: pd.DataFrame, rows: str, columns: str) -> list[str]:
 
 
 def _kind(experiment: str) -> str:
-    """Which figure an experiment draws: ``figure3-selected`` draws figure 3's."""
+    """Which figure an experiment draws: ``figure3-selected`` draws figure 3's, and every
+    ``table2-*`` (paper reading, 25 actions, calibration) table 2's."""
+    if experiment.startswith("table2-"):
+        return "table2"
     return experiment.removesuffix(SELECTED_SUFFIX)
 
 
@@ -316,19 +346,31 @@ def _method_order(methods: pd.Series) -> list[str]:
 
 
 def _draw_table2(suite: str, frame: pd.DataFrame, path: Path) -> str:
-    """Table 2: ACC, AUC and APR (mean ± std over runs) per method and hospital, and a bar plot."""
+    """Table 2: ACC, AUC and APR (mean ± std over runs, and the mean bootstrap interval) per method
+    and hospital, and a bar plot."""
     ok = frame[frame["status"] == "ok"]
     stats = ok.groupby(["method", "env"], sort=False)[list(METRICS)].agg(["mean", "std"])
+    # each run's bootstrap bounds, averaged over runs (NaN in a table written before intervals)
+    bounds = (
+        ok.reindex(columns=["method", "env", *INTERVAL_NAMES]).groupby(["method", "env"], sort=False).mean()
+    )
     envs = list(dict.fromkeys(ok["env"]))
     test_env = sorted(envs)[-1]
-    lines = [f"## Table 2: {suite}", "", f"Held-out hospital: {test_env}; mean ± std over runs.", ""]
+    note = f"Held-out hospital: {test_env}; mean ± std over runs."
+    if bounds.notna().to_numpy().any():
+        note += " [lo, hi]: 95% bootstrap interval over the hospital's stays, the runs' bounds averaged."
+    lines = [f"## Table 2: {suite}", "", note, ""]
     for env in [test_env, *[e for e in envs if e != test_env]]:
         lines += [f"### {env}", "", "| method | ACC | AUC | APR |", "|---|---|---|---|"]
         for method in _method_order(ok["method"]):
             if (method, env) not in stats.index:
                 continue
             row = stats.loc[(method, env)]
-            cells = [f"{row[(m, 'mean')]:.3f} ± {np.nan_to_num(row[(m, 'std')]):.3f}" for m in METRICS]
+            cells = [
+                f"{row[(m, 'mean')]:.3f} ± {np.nan_to_num(row[(m, 'std')]):.3f}"
+                + _interval(bounds.loc[(method, env)], m)
+                for m in METRICS
+            ]
             lines.append(f"| {_md(_name(method))} | " + " | ".join(cells) + " |")
         lines.append("")
     test = stats.xs(test_env, level="env")
@@ -352,6 +394,12 @@ def _draw_table2(suite: str, frame: pd.DataFrame, path: Path) -> str:
     return "\n".join(lines)
 
 
+def _interval(bounds: pd.Series, metric: str) -> str:
+    """`` [lo, hi]`` of ``metric``'s bootstrap bounds, or nothing where the rows have none."""
+    low, high = bounds[f"{metric}_lo"], bounds[f"{metric}_hi"]
+    return "" if np.isnan(low) or np.isnan(high) else f" [{low:.3f}, {high:.3f}]"
+
+
 def report_directory(directory: Path) -> list[Path]:
     """Redraw every figure and report under ``directory`` from its ``results.csv`` files."""
     directory = Path(directory)
@@ -361,10 +409,87 @@ def report_directory(directory: Path) -> list[Path]:
     written = []
     for table in tables:
         frame = load_results(table)
-        written += draw(
-            frame, table.parent, root=directory, beside=_paper_rows_beside(frame, table, directory)
-        )
+        curves = draw_learning_curves(frame, table.parent, root=directory)
+        beside = _paper_rows_beside(frame, table, directory)
+        written += [*curves, *draw(frame, table.parent, root=directory, beside=beside, curve_figures=curves)]
     return written
+
+
+# --------------------------------------------------------------------------- learning curves
+
+CELL_COLUMNS = ("suite", "method", "n_traj", "n_spurious", "ablation")
+CURVE_FIRST = ("loss", "accuracy", "train_accuracy", "heldout_accuracy", "val_loglik")
+"""Panels drawn first; every other metric follows in name order (a method's terms side by side)."""
+NOT_METRICS = {"config_id", "selected", "phase", "step", "run", "seed", "updates", *CELL_COLUMNS}
+
+
+def learning_curves(frame: pd.DataFrame, folder: Path) -> pd.DataFrame | None:
+    """The curves of the table's ok cells (each run's evaluated config), with ``updates`` and the
+    cell's suite, method, N, k and ablation; None where no cell recorded curves (an older table)."""
+    ok = frame[frame["status"] == "ok"].drop_duplicates("config_hash")
+    parts = []
+    for row in ok.to_dict("records"):
+        curves = read_curves(folder, str(row["config_hash"]))
+        if curves is None or curves.empty:
+            continue
+        curves = curves.assign(updates=cumulative_steps(curves), **{c: row[c] for c in CELL_COLUMNS})
+        parts.append(curves[curves["selected"].astype(bool)])
+    return pd.concat(parts, ignore_index=True) if parts else None
+
+
+def draw_learning_curves(frame: pd.DataFrame, out_dir: Path, root: Path | None = None) -> list[Path]:
+    """One learning-curve figure per (suite, N, k) of ``frame`` from ``out_dir/curves``, written
+    inside ``root`` (default ``out_dir``); none (an empty list) where no cell recorded curves."""
+    out_dir = Path(out_dir)
+    root = out_dir if root is None else Path(root)
+    inside = out_dir.absolute().relative_to(root.absolute())
+    curves = learning_curves(frame, out_dir)
+    if curves is None:
+        return []
+    written = []
+    for (suite, n_traj, n_spurious), part in curves.groupby(["suite", "n_traj", "n_spurious"], sort=True):
+        name = check_name(f"learning_curves_{suite}_N{n_traj}_k{n_spurious}.png", "figure file")
+        path = resolve_inside(root, inside, name)
+        _draw_curves(part, f"{suite}, N={n_traj}, k={n_spurious}", path)
+        written.append(path)
+    return written
+
+
+def _curve_metrics(curves: pd.DataFrame) -> list[str]:
+    present = [c for c in curves.columns if c not in NOT_METRICS and np.isfinite(curves[c]).any()]
+    return [m for m in CURVE_FIRST if m in present] + sorted(m for m in present if m not in CURVE_FIRST)
+
+
+def _draw_curves(curves: pd.DataFrame, title: str, path: Path) -> None:
+    """A panel per metric, a line per method (and ablation), mean ± s.e. over runs; a legend panel."""
+    metrics = _curve_metrics(curves)
+    columns = min(4, len(metrics) + 1)
+    rows = math.ceil((len(metrics) + 1) / columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 2.5 * rows), squeeze=False)
+    keys = [m if a == "full" else a for m, a in zip(curves["method"], curves["ablation"], strict=True)]
+    series = curves.assign(series=keys).groupby("series", sort=False)
+    handles = {}
+    for axis, metric in zip(axes.flat, metrics, strict=False):
+        for index, (key, part) in enumerate(series):
+            stats = part.groupby("updates")[metric].agg(["mean", "std", "count"]).dropna(subset=["mean"])
+            if stats.empty:
+                continue
+            sem = stats["std"].fillna(0.0) / np.sqrt(stats["count"])
+            style = {**_style(key, index), "marker": "o", "markersize": 2}  # a one-chunk phase is a dot
+            (line,) = axis.plot(stats.index, stats["mean"], label=_name(key), **style)
+            axis.fill_between(
+                stats.index, stats["mean"] - sem, stats["mean"] + sem, color=line.get_color(), alpha=0.2
+            )
+            handles.setdefault(_name(key), line)
+        axis.set_title(metric, fontsize=9)
+        axis.tick_params(labelsize=7)
+        axis.set_xlabel("updates", fontsize=7)
+    for axis in axes.flat[len(metrics) :]:
+        axis.axis("off")
+    axes.flat[len(metrics)].legend(
+        list(handles.values()), list(handles), loc="center", fontsize=8, title=title, title_fontsize=9
+    )
+    _save(figure, path)
 
 
 def _paper_rows_beside(frame: pd.DataFrame, table: Path, root: Path) -> pd.DataFrame | None:

@@ -5,6 +5,12 @@ be overridden; ``quick`` applies the file's ``[quick]`` table (a reduced grid fo
 A ``[selection]`` table (see ``icil.experiments.selection``) makes every cell a model selection
 over its method's search space; ``select="train-val"`` applies it to any grid, with the search
 spaces of ``configs/figure3-selected.toml`` where the grid file has none.
+
+Suite options beyond N and k: ``[suite_options]`` sets them for every cell, and ``[[variants]]``
+(tables with a ``name`` and suite options) makes each variant a grid axis: a variant's cells with k
+spurious features have a results table of their own, ``<experiment>/<name>-k<k>/<suite>/``.
+``variant_from`` reads the one variant from a calibration's ``choice.json`` (a path inside the
+results root), with the grid's own ``[suite_options]`` over it.
 """
 
 from __future__ import annotations
@@ -33,13 +39,36 @@ ABLATIONS: dict[str, dict[str, bool]] = {
     "no-energy": {"use_energy": False},
     "only-pi": {"use_inv": False, "use_dyn": False, "use_mi": False, "use_energy": False},
 }
-EXPERIMENTS = ("figure3", "figure3-selected", "ablations", "train-test", "noise", "table2")
+COLUMN_REFERENCES = {"covariates-only": "covariates", "spurious-only": "spurious"}
+"""Reference rows of the clinical suite learnt by BC, with BC's config and search space, on a subset
+of the observation columns: ``covariates-only`` ignores the spurious features perfectly,
+``spurious-only`` sees nothing else."""
+SUBSET_LEARNER = "bc"
+EXPERIMENTS = (
+    "figure3",
+    "figure3-selected",
+    "ablations",
+    "train-test",
+    "noise",
+    "table2",
+    "table2-paper",
+    "table2-25",
+    "table2-calibration",
+)
 DEFAULT_SPACES = "figure3-selected"
 """The grid file whose ``[selection]`` search spaces ``select="train-val"`` uses for a grid without one."""
 SELECT_CHOICES = ("paper", "train-val")
 _NAME_LISTS = ("suites", "methods", "ablations", "eval_envs")
 _INT_LISTS = {"n_traj": 1, "n_spurious": 0}  # field: smallest value
 _COUNTS = ("runs", "steps", "episodes")
+_GRID_AXES = {"name": "suites", "n_patients": "n_traj", "n_spurious": "n_spurious"}
+"""Suite options a grid sets with its own fields, not in [suite_options] or [[variants]]."""
+Options = tuple[tuple[str, Any], ...]
+
+
+def learner_of(method: str) -> str:
+    """The method that trains ``method``'s cell: BC for a column-subset reference row, else itself."""
+    return SUBSET_LEARNER if method in COLUMN_REFERENCES else method
 
 
 @dataclass(frozen=True)
@@ -59,6 +88,20 @@ class Cell:
     overrides: tuple[tuple[str, Any], ...] = ()
     selection: Selection | None = None
     """With a selection, the cell searches its method's space (config 0 = the config above)."""
+    variant: str = ""
+    """The name of the grid's variant the cell belongs to (empty: the grid has no variants)."""
+    suite_options: Options = ()
+    """Options of the cell's suite beyond N and k (e.g. the clinical suite's spurious_mechanism)."""
+
+    @property
+    def learner(self) -> str:
+        """The method trained in this cell: its own, or BC for a column-subset reference row."""
+        return learner_of(self.method)
+
+    @property
+    def table_folder(self) -> tuple[str, ...]:
+        """Folders between the experiment and the suite in the cell's results path."""
+        return (f"{self.variant}-k{self.n_spurious}",) if self.variant else ()
 
     @property
     def key(self) -> tuple:
@@ -69,14 +112,14 @@ class Cell:
         return {"steps": self.steps, **ABLATIONS[self.ablation], **dict(self.overrides)}
 
     def method_config(self) -> dict[str, Any] | None:
-        """The method's full config (defaults included); None for a reference row such as the
-        clinicians', and for an invalid config (the cell then fails and its row holds the error)."""
+        """The learner's full config (defaults included); None for a reference row read off the data
+        (the clinicians'), and for an invalid config (the cell then fails and its row holds the error)."""
         from icil.algorithms import METHODS, get_method
 
-        if self.method not in METHODS:
+        if self.learner not in METHODS:
             return None
         try:
-            return get_method(self.method).Config.from_dict(self.method_overrides()).to_dict()
+            return get_method(self.learner).Config.from_dict(self.method_overrides()).to_dict()
         except IcilError:
             return None
 
@@ -88,15 +131,17 @@ class Cell:
         return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def as_json(self) -> dict[str, Any]:
-        """The cell's fields; ``selection`` only where there is one, so that a paper-default
-        cell keeps the hash it had before selection existed."""
+        """The cell's fields; ``selection``, ``variant`` and ``suite_options`` only where set, so
+        that a cell keeps the hash it had before those existed."""
         fields = dataclasses.asdict(self)
-        if self.selection is None:
-            del fields["selection"]
+        for name in ("selection", "variant", "suite_options"):
+            if not fields[name]:
+                del fields[name]
         return fields
 
     def label(self) -> str:
-        extra = f" k={self.n_spurious}" if self.n_spurious != 3 else ""
+        extra = f" {self.variant}" if self.variant else ""
+        extra += f" k={self.n_spurious}" if self.n_spurious != 3 else ""
         extra += f" {self.ablation}" if self.ablation != "full" else ""
         extra += f" {self.selection.rule} x{self.selection.n_configs}" if self.selection else ""
         return f"{self.suite} {self.method} N={self.n_traj}{extra}"
@@ -117,9 +162,17 @@ class Grid:
     overrides: tuple[tuple[str, Any], ...] = ()
     method_overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     selection: Selection | None = None
+    suite_options: Options = ()
+    variants: tuple[tuple[str, Options], ...] = ()
+    """(name, suite options) of each variant; empty: the grid's cells have no variant."""
 
     def __post_init__(self) -> None:
         check_name(self.experiment, "grid field 'experiment'")
+        names = [name for name, _ in self.variants]
+        for name in names:
+            check_name(name, "grid field 'variants': name")
+        if len(set(names)) != len(names):
+            raise IcilError(f"grid field 'variants' names a variant twice: {names}")
         for name in _NAME_LISTS:
             for value in getattr(self, name):
                 check_name(value, f"grid field '{name}'")
@@ -140,7 +193,7 @@ class Grid:
         from icil.experiments.suites import suite_kind
 
         for suite in self.suites:
-            envs = _suite_env_names(suite, self.n_spurious, self.n_traj)
+            envs = _suite_env_names(suite, self.n_spurious, self.n_traj, self.option_sets())
             unknown = [e for e in self.eval_envs if e not in envs]
             if unknown:
                 raise IcilError(
@@ -155,26 +208,40 @@ class Grid:
                     )
         if self.selection is not None:
             self._check_selection([s for s in self.suites if not suite_kind(s).supports_selection])
-        for cell in {c.method: c for c in self.cells() if c.method in METHODS}.values():
-            searched = cell.selection.configs(cell.method) if cell.selection else [{}]
+        for cell in {c.method: c for c in self.cells() if c.learner in METHODS}.values():
+            searched = cell.selection.configs(cell.learner) if cell.selection else [{}]
             for index, config in enumerate(searched):
                 try:
-                    get_method(cell.method).Config.from_dict({**cell.method_overrides(), **config})
+                    get_method(cell.learner).Config.from_dict({**cell.method_overrides(), **config})
                 except IcilError as error:
                     which = f", searched config {index} {config}" if index else ""
                     raise IcilError(f"grid config of method {cell.method}{which}: {error}") from None
 
     def _check_selection(self, unsupported: Sequence[str]) -> None:
+        from icil.experiments.suites import suite_kind
+
         if unsupported:
             raise IcilError(
-                f"model selection (--select, [selection]) runs on the control suites; {unsupported[0]} is clinical"
+                f"model selection (--select, [selection]) is not available for suite {unsupported[0]}"
+            )
+        no_oracle = [s for s in self.suites if not suite_kind(s).supports_oracle]
+        if self.selection.oracle and no_oracle:
+            raise IcilError(
+                f"the test-environment oracle rolls out policies in a control suite's test environment; "
+                f"suite {no_oracle[0]} has none: set oracle = false (or --no-oracle)"
             )
         if self.selection.oracle and "test" not in self.eval_envs:
             raise IcilError(
                 "the test-environment oracle needs 'test' in eval_envs; add it, or --no-oracle (oracle = false)"
             )
 
+    def option_sets(self) -> list[dict[str, Any]]:
+        """The suite options of each variant (one set, the grid's, without variants)."""
+        variants = self.variants or (("", ()),)
+        return [{**dict(self.suite_options), **dict(options)} for _, options in variants]
+
     def cells(self) -> list[Cell]:
+        variants = self.variants or (("", ()),)
         return [
             Cell(
                 self.experiment,
@@ -187,31 +254,59 @@ class Grid:
                 self.steps,
                 self.episodes,
                 self.eval_envs,
-                tuple(
-                    sorted(
-                        {**dict(self.overrides), **dict(dict(self.method_overrides).get(method, ()))}.items()
-                    )
-                ),
-                self.selection.for_method(method) if self.selection else None,
+                self._method_overrides(method),
+                self.selection.for_method(learner_of(method)) if self.selection else None,
+                variant,
+                tuple(sorted({**dict(self.suite_options), **dict(options)}.items())),
             )
-            for suite, k, n_traj, method, ablation in itertools.product(
-                self.suites, self.n_spurious, self.n_traj, self.methods, self.ablations
+            for suite, (variant, options), k, n_traj, method, ablation in itertools.product(
+                self.suites, variants, self.n_spurious, self.n_traj, self.methods, self.ablations
             )
         ]
 
+    def _method_overrides(self, method: str) -> Options:
+        """The grid's overrides and ``method``'s own (BC's for a column-subset reference row)."""
+        own = dict(dict(self.method_overrides).get(learner_of(method), ()))
+        return tuple(sorted({**dict(self.overrides), **own}.items()))
 
-def _suite_env_names(suite: str, n_spurious: Sequence[int], n_traj: Sequence[int]) -> tuple[str, ...]:
-    """The environments of ``suite`` (building it with every k and N checks those too)."""
+
+def _suite_env_names(
+    suite: str, n_spurious: Sequence[int], n_traj: Sequence[int], option_sets: Sequence[dict[str, Any]]
+) -> tuple[str, ...]:
+    """The environments of ``suite`` (building it with every k, N and set of suite options checks
+    those too); every variant must have the same ones."""
     from icil.envs.clinical import SUITE_NAME, get_clinical_suite
-    from icil.suites import TASKS, get_suite
+    from icil.suites import TASKS
 
     if suite == SUITE_NAME:
-        built = [get_clinical_suite(n_patients=n, n_spurious=k) for k in n_spurious for n in n_traj]
-        return built[0].env_names
-    if suite not in TASKS:
+        built = [
+            get_clinical_suite(n_patients=n, n_spurious=k, **options)
+            for options in option_sets
+            for k in n_spurious
+            for n in n_traj
+        ]
+        names = {s.env_names for s in built}
+    elif suite in TASKS:
+        built = [control_suite(suite, k, options) for options in option_sets for k in n_spurious]
+        names = {(*(env.name for env in s.train_envs()), "test") for s in built}
+    else:
         raise IcilError(f"unknown suite '{suite}'; choose one of: {', '.join([*TASKS, SUITE_NAME])}")
-    built = [get_suite(suite, n_spurious=k) for k in n_spurious]
-    return (*(env.name for env in built[0].train_envs()), "test")
+    if len(names) > 1:
+        raise IcilError(f"the variants of suite {suite} have different environments: {sorted(names)}")
+    return next(iter(names))
+
+
+def control_suite(name: str, n_spurious: int, options: dict[str, Any]) -> Any:
+    """A control suite with a grid's suite options (those of ``icil.suites.get_suite``)."""
+    from icil.suites import get_suite
+
+    try:
+        return get_suite(name, n_spurious=n_spurious, **options)
+    except TypeError:
+        raise IcilError(
+            f"suite {name}: unknown suite option(s) in {sorted(options)}; a control suite takes "
+            "include_id, stride, protocol and test_factors"
+        ) from None
 
 
 def _check_whole(where: str, value: Any, minimum: int) -> None:
@@ -243,12 +338,46 @@ def _check_field(name: str, value: Any, where: str) -> None:
         if not isinstance(value, dict):
             raise IcilError(f"{where} must be a table of config fields, e.g. [overrides] batch_size = 32")
         _check_finite(where, value)
+    elif name == "suite_options":
+        _check_suite_options(value, where)
+    elif name == "variants":
+        if not isinstance(value, list) or not value or not all(isinstance(v, dict) for v in value):
+            raise IcilError(f'{where} must be a list of tables, e.g. [[variants]] name = "shared"')
+        for index, variant in enumerate(value):
+            options = {k: v for k, v in variant.items() if k != "name"}
+            if not isinstance(variant.get("name"), str):
+                raise IcilError(f'{where}: variant {index + 1} needs a name, e.g. name = "shared"')
+            check_name(variant["name"], f"{where}: variant {index + 1} name")
+            _check_suite_options(options, f"{where}: variant {variant['name']}")
+    elif name == "variant_from":
+        if not isinstance(value, str) or not value:
+            raise IcilError(
+                f'{where} must be a path inside the results root, e.g. "table2-calibration/choice.json"'
+            )
     elif name == "method_overrides":
         if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
             raise IcilError(f"{where} must hold one table per method, e.g. [method_overrides.icil]")
         for method, fields in value.items():
             check_name(method, f"{where} method")
             _check_finite(f"{where} [{method}]", fields)
+
+
+def _check_suite_options(value: Any, where: str) -> None:
+    """A table of suite options: no option the grid sets with a field of its own, finite numbers."""
+    if not isinstance(value, dict):
+        raise IcilError(f"{where} must be a table of suite options, e.g. [suite_options] test_p = 0.8")
+    for key in value:
+        if key in _GRID_AXES:
+            raise IcilError(f"{where}: '{key}' is set by the grid field '{_GRID_AXES[key]}'")
+    _check_finite(where, value)
+    for key, item in value.items():
+        if isinstance(item, list):
+            _check_finite(f"{where} {key}", dict(enumerate(item)))
+
+
+def _frozen(options: dict[str, Any]) -> Options:
+    """Suite options as a sorted tuple, lists as tuples (a cell is hashable)."""
+    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in options.items()))
 
 
 def _check_finite(where: str, fields: dict[str, Any]) -> None:
@@ -265,12 +394,14 @@ def load_grid(
     select: str | None = None,
     n_configs: int | None = None,
     oracle: bool | None = None,
+    results: Path | None = None,
     **changes: Any,
 ) -> Grid:
     """The grid of ``experiment`` (or of a TOML ``file``), with ``changes`` (None = keep).
 
     ``select`` "train-val" makes it a model selection (the file's ``[selection]``, or the default
     search spaces), "paper" drops a file's selection; ``n_configs`` and ``oracle`` change it.
+    A grid's ``variant_from`` is read inside ``results`` (the results root, default ``results``).
     """
     path, values = _read_grid_file(experiment, file)
     quick_values = values.pop("quick", {})
@@ -281,7 +412,8 @@ def load_grid(
         values.update(quick_values)
     selection, source = _selection(path, tables, quick, select, n_configs, oracle)
     changes = {k: v for k, v in changes.items() if v is not None}
-    known = {f.name for f in dataclasses.fields(Grid)} - {"selection"}  # a table of its own, read above
+    # selection: a table of its own, read above; variant_from: read into variants below
+    known = {f.name for f in dataclasses.fields(Grid)} - {"selection"} | {"variant_from"}
     unknown = sorted((set(values) | set(changes)) - known)
     if unknown:
         raise IcilError(f"{path}: unknown grid field(s) {', '.join(unknown)}")
@@ -289,6 +421,9 @@ def load_grid(
         _check_field(name, value, f"{path}: grid field '{name}'")
     for name, value in changes.items():  # the command's options, named as its flags
         _check_field(name, value, "--" + {"suites": "suite"}.get(name, name).replace("_", "-"))
+    if "variant_from" in values:
+        _use_chosen_variant(path, values, Path("results") if results is None else Path(results))
+        _check_field("variants", values["variants"], f"{path}: the variant of 'variant_from'")
     values.update(changes)
     for name in (*_NAME_LISTS, *_INT_LISTS):
         if name in values:
@@ -300,12 +435,31 @@ def load_grid(
             for method, fields in dict(values.get("method_overrides", ())).items()
         )
     )
+    values["suite_options"] = _frozen(values.get("suite_options", {}))
+    values["variants"] = tuple(
+        (v["name"], _frozen({k: o for k, o in v.items() if k != "name"})) for v in values.get("variants", ())
+    )
     if selection is not None:
         _check_spaces(selection, values.get("methods", ()), source)
     try:
         return Grid(**values, selection=selection)
     except TypeError as error:
         raise IcilError(f"{path}: incomplete grid ({error})") from None
+
+
+def _use_chosen_variant(path: Path, values: dict[str, Any], results: Path) -> None:
+    """Replace ``variant_from`` in a grid's ``values`` by the variant (and its k) that the
+    calibration's choice file names; the grid's own ``[suite_options]`` override the variant's
+    (``table2-25`` takes the chosen variant with the 25 actions)."""
+    from icil.experiments.calibration import read_choice
+    from icil.io import resolve_inside
+
+    given = [name for name in ("variants", "n_spurious") if name in values]
+    if given:
+        raise IcilError(f"{path}: '{given[0]}' and 'variant_from' exclude each other (the choice sets both)")
+    name, n_spurious, options = read_choice(resolve_inside(results, values.pop("variant_from")))
+    values["variants"] = [{"name": name, **options, **values.get("suite_options", {})}]
+    values["n_spurious"] = [n_spurious]
 
 
 def _read_grid_file(experiment: str, file: Path | None) -> tuple[Path, dict[str, Any]]:
@@ -378,7 +532,8 @@ def _with_quick(table: dict[str, Any], quick_table: dict[str, Any], path: Path) 
 def _check_spaces(selection: Selection, methods: Sequence[str], source: Path) -> None:
     from icil.algorithms import METHODS
 
-    missing = [m for m in methods if m in METHODS and not selection.space(m)]
+    learners = dict.fromkeys(learner_of(m) for m in methods)  # a reference row searches BC's space
+    missing = [m for m in learners if m in METHODS and not selection.space(m)]
     if missing:
         raise IcilError(
             f"{source}: [selection] has no search space for {', '.join(missing)}; "

@@ -15,6 +15,7 @@ import pandas as pd
 from icil.errors import IcilError
 from icil.experiments.selection import LABELS
 from icil.io import check_name, file_lock, write_csv
+from icil.metrics import INTERVAL_NAMES
 
 COLUMNS = (
     "experiment",
@@ -43,7 +44,11 @@ COLUMNS = (
 SELECTION_COLUMNS: dict[str, Any] = {"selection": "paper", "config_id": -1, "val_loglik": math.nan}
 """Columns added with model selection, and the values that a table written before them means:
 a paper-default cell, no searched config, no held-out log-likelihood."""
-ALL_COLUMNS = (*COLUMNS, *SELECTION_COLUMNS)
+INTERVAL_COLUMNS: dict[str, float] = dict.fromkeys(INTERVAL_NAMES, math.nan)
+"""Bootstrap intervals of ACC, AUC and APR (clinical rows); NaN in other rows and in a table
+written before them."""
+OPTIONAL_COLUMNS = {**SELECTION_COLUMNS, **INTERVAL_COLUMNS}
+ALL_COLUMNS = (*COLUMNS, *OPTIONAL_COLUMNS)
 KEY_COLUMNS = ("experiment", "suite", "method", "n_traj", "n_spurious", "ablation", "config_hash")
 
 
@@ -99,7 +104,8 @@ def read_results(path: Path) -> pd.DataFrame:
     A damaged last row (a partial line, a wrong number of fields, a status other than ok or
     failed: what a write cut short leaves) is dropped with a warning, so its cell runs again;
     damage anywhere else, or a suite or experiment that is not a safe name, is an error. A table
-    written before model selection (without ``SELECTION_COLUMNS``) reads as paper-default rows.
+    written before model selection (without ``SELECTION_COLUMNS``) reads as paper-default rows,
+    and one written before intervals (without ``INTERVAL_COLUMNS``) with NaN bounds.
     """
     path = Path(path)
     try:
@@ -138,8 +144,11 @@ def read_results(path: Path) -> pd.DataFrame:
         else:
             log.warning(f"{path}: line {line} dropped ({problem}: a write cut short); its cell runs again")
             kept = starts[index]
-    frame = pd.read_csv(StringIO("".join(lines[:kept])), keep_default_na=False, na_values=[""])
-    for column, default in SELECTION_COLUMNS.items():
+    # a hash of digits only (or digits and one "e") must not be read as a number
+    frame = pd.read_csv(
+        StringIO("".join(lines[:kept])), keep_default_na=False, na_values=[""], dtype={"config_hash": str}
+    )
+    for column, default in OPTIONAL_COLUMNS.items():
         if column not in frame:
             frame[column] = default
     return frame[list(ALL_COLUMNS)]

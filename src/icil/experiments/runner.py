@@ -7,8 +7,9 @@ resumes by skipping the cells already in the table. A cell that fails (an except
 recorded with status ``failed`` and its error, and the sweep goes on.
 
 Beside the table: ``configs.json`` (each cell's full config and, for a model-selection cell, its
-search and choices), ``search.csv`` (a selection cell's scores per config and run) and
-``curves/<config_hash>.json`` (every cell's training curves).
+search and choices), ``search.csv`` (a selection cell's scores per config and run) and every
+cell's training curves: ``curves/<config_hash>.json`` (with the cell's config) and
+``curves/<config_hash>.csv`` (one row per chunk, config and run; see ``icil.experiments.curves``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import pandas as pd
 
 import icil
 from icil.errors import IcilError
+from icil.experiments.curves import CURVES_FOLDER, SEARCH_FILE, write_curves_csv
 from icil.experiments.grid import Cell, Grid
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
 from icil.experiments.suites import experiment_suite
@@ -115,16 +117,16 @@ def _train_and_evaluate(cell: Cell) -> Trained:
 
     started = time.perf_counter()
     suite = experiment_suite(cell)
+    reference = suite.reference_rows(cell)  # read off the data: nothing to select
+    if reference is not None:
+        return reference, 0.0, None, None
     if cell.selection is not None:
         searched = suite.search(cell)
         search = {"record": searched.outcome.record(cell), "rows": searched.outcome.search_rows()}
         return searched.rows, searched.train_s, searched.outcome.curves(), search
-    reference = suite.reference_rows(cell)
-    if reference is not None:
-        return reference, 0.0, None, None
     seeds = list(range(cell.runs))
     datasets = suite.training_data(cell)
-    learner = build_method(cell.method, DataSpec.of(datasets[0]), cell.method_overrides())
+    learner = build_method(cell.learner, DataSpec.of(datasets[0]), cell.method_overrides())
     result = fit(learner, datasets, seeds)
     _check_finite(result.history)
     train_s = time.perf_counter() - started
@@ -147,8 +149,6 @@ def _cell_key(cell: Cell) -> tuple:
 
 
 CONFIGS_FILE = "configs.json"
-SEARCH_FILE = "search.csv"
-CURVES_FOLDER = "curves"
 
 
 def record_configs(path: Path, cells: Sequence[Cell], searches: dict[str, Any] | None = None) -> None:
@@ -180,11 +180,18 @@ def _finite(value: Any) -> Any:
     return value
 
 
-def record_curves(folder: Path, cell: Cell, curves: list[dict[str, Any]]) -> None:
-    """``curves/<config_hash>.json``: the cell's training curves (per chunk, per run)."""
+def record_curves(
+    folder: Path,
+    cell: Cell,
+    curves: list[dict[str, Any]],
+    search_rows: Sequence[dict[str, Any]] | None = None,
+) -> None:
+    """``curves/<config_hash>.json`` and ``.csv``: the cell's training curves (per chunk, per run;
+    in the CSV, ``selected`` marks each run's chosen config, from a selection cell's ``search_rows``)."""
     path = resolve_inside(folder, CURVES_FOLDER, f"{cell.config_hash()}.json")
     content = {"cell": cell.as_json(), "config_hash": cell.config_hash(), "fits": curves}
     atomic_write(path, (json.dumps(_finite(content), indent=1, sort_keys=True, default=str) + "\n").encode())
+    write_curves_csv(folder, cell.config_hash(), curves, search_rows)
 
 
 def record_search(path: Path, cell: Cell, rows: Sequence[dict[str, Any]]) -> None:
@@ -229,7 +236,8 @@ def _read_configs(path: Path) -> dict[str, Any]:
 
 
 def table_path(out: Path, cell: Cell) -> Path:
-    return resolve_inside(out, cell.experiment, cell.suite, "results.csv")
+    """``OUT/<experiment>/[<variant>-k<k>/]<suite>/results.csv``: a grid variant's table is its own."""
+    return resolve_inside(out, cell.experiment, *cell.table_folder, cell.suite, "results.csv")
 
 
 CellHook = Callable[[Cell, list[dict[str, Any]], int, int], None]
@@ -287,7 +295,7 @@ def _run_grid_locked(
         path = table_path(out, cell)
         # the cell's files before its rows: a cell in the table has its curves and search
         if output.curves is not None:
-            record_curves(path.parent, cell, output.curves)
+            record_curves(path.parent, cell, output.curves, output.search["rows"] if output.search else None)
         if output.search is not None:
             record_search(path.with_name(SEARCH_FILE), cell, output.search["rows"])
         tables[path].append(output.rows)

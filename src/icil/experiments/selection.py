@@ -18,7 +18,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -303,7 +303,7 @@ class SearchOutcome:
             "holdout": selection.holdout,
             "seed": selection.seed,
             "n_configs": selection.n_configs,
-            "search_space": selection.search_space_json(cell.method),
+            "search_space": selection.search_space_json(cell.learner),
             "configs": [
                 {
                     "config_id": fit.config_id,
@@ -361,27 +361,43 @@ def _json_floats(values: np.ndarray) -> list[float | None]:
     return [float(v) if np.isfinite(v) else None for v in np.asarray(values, dtype=np.float64)]
 
 
-def search_cell(cell: Cell, suite: ControlSuite, datasets: Sequence[Transitions]) -> SearchOutcome:
-    """Train ``cell``'s searched configs on each run's training split, select per run on the held-out
-    split, and evaluate the selected policies (and, with ``oracle``, every config) in the cell's
-    evaluation environments. ``datasets[r]`` is run ``r``'s demonstrations."""
+class SearchFits(NamedTuple):
+    """Every searched config trained on each run's training split, and each run's choice."""
+
+    fits: list[ConfigFit]
+    selected: np.ndarray
+    heldout_counts: list[list[int]]
+    train_s: float
+
+
+def fit_search(cell: Cell, suite: Any, datasets: Sequence[Transitions]) -> SearchFits:
+    """Train ``cell``'s searched configs on each run's training split and select per run on the
+    held-out split (never on a test environment). ``datasets[r]`` is run ``r``'s training data;
+    ``suite`` (its ``to_json``) is recorded in each policy."""
     started = time.perf_counter()
     selection = cell.selection
-    if selection.oracle and TEST_ENV not in cell.eval_envs:
-        raise IcilError(
-            f"the test-environment oracle needs '{TEST_ENV}' in eval_envs; add it, or oracle = false"
-        )
     # The split depends on the grid seed and the run alone: every method holds out the same trajectories.
     splits = [split_holdout(d, selection.holdout, (selection.seed, r)) for r, d in enumerate(datasets)]
     train, heldout = [s[0] for s in splits], [s[1] for s in splits]
     fits = [
         train_config(cell, index, overrides, train, heldout, suite)
-        for index, overrides in enumerate(selection.configs(cell.method))
+        for index, overrides in enumerate(selection.configs(cell.learner))
     ]
     selected = pick(np.stack([f.val_loglik for f in fits]))
-    train_s = time.perf_counter() - started
-    rows, oracle, test_return = evaluate_search(cell, suite, fits, selected)
     counts = [d.env_counts().tolist() for d in heldout]
+    return SearchFits(fits, selected, counts, time.perf_counter() - started)
+
+
+def search_cell(cell: Cell, suite: ControlSuite, datasets: Sequence[Transitions]) -> SearchOutcome:
+    """Train ``cell``'s searched configs on each run's training split, select per run on the held-out
+    split, and evaluate the selected policies (and, with ``oracle``, every config) in the cell's
+    evaluation environments. ``datasets[r]`` is run ``r``'s demonstrations."""
+    if cell.selection.oracle and TEST_ENV not in cell.eval_envs:
+        raise IcilError(
+            f"the test-environment oracle needs '{TEST_ENV}' in eval_envs; add it, or oracle = false"
+        )
+    fits, selected, counts, train_s = fit_search(cell, suite, datasets)
+    rows, oracle, test_return = evaluate_search(cell, suite, fits, selected)
     return SearchOutcome(rows, fits, selected, oracle, test_return, counts, train_s)
 
 
@@ -391,7 +407,7 @@ def train_config(
     overrides: dict[str, Any],
     train: Sequence[Transitions],
     heldout: Sequence[Transitions],
-    suite: ControlSuite,
+    suite: Any,
 ) -> ConfigFit:
     """One config, all runs in one ``fit``, scored on the training and held-out splits only."""
     from icil.algorithms import build_method, fit
@@ -399,7 +415,7 @@ def train_config(
     from icil.policy import from_fit
 
     seeds = list(range(cell.runs))
-    learner = build_method(cell.method, DataSpec.of(train[0]), {**cell.method_overrides(), **overrides})
+    learner = build_method(cell.learner, DataSpec.of(train[0]), {**cell.method_overrides(), **overrides})
     policy_phase = learner.phases()[-1].name
     scores: dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 

@@ -3,6 +3,8 @@
 The runner asks a cell's suite for each run's training data, for the rows of a reference method
 (the clinicians' own actions), for the results-table rows of a trained policy and for a model
 selection; it never asks which suite it has. ``experiment_suite(cell)`` is the one place that does.
+The clinical suite's column-subset reference rows (``covariates-only``, ``spurious-only``) are
+learnt by BC: the suite gives their cells the subset's columns, in training and in evaluation.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from icil.data import Transitions
 from icil.envs.clinical import get_clinical_suite
 from icil.errors import IcilError
 from icil.experiments import table2
-from icil.experiments.selection import SearchOutcome, search_cell
-from icil.suites import TASKS, ControlSuite, get_suite
+from icil.experiments.grid import COLUMN_REFERENCES, control_suite
+from icil.experiments.selection import SearchOutcome, fit_search, search_cell
+from icil.metrics import INTERVAL_NAMES
+from icil.suites import TASKS, ControlSuite
 
 if TYPE_CHECKING:
     from icil.envs.clinical import ClinicalCohorts, ClinicalSuite
@@ -46,8 +50,11 @@ class ExperimentSuite(ABC):
     kind: ClassVar[str]
     """A word for the suite's family, for messages: ``control`` or ``clinical``."""
     supports_selection: ClassVar[bool] = False
+    supports_oracle: ClassVar[bool] = False
+    """Whether a selection may report the test-environment oracle (a rollout in a test environment)."""
     reference_methods: ClassVar[tuple[str, ...]] = ()
-    """Methods that are not learnt but read off the data (their rows come from ``reference_rows``)."""
+    """Rows beside the learnt methods': read off the data (their rows come from ``reference_rows``)
+    or learnt by BC on a subset of the columns (``COLUMN_REFERENCES``)."""
 
     @classmethod
     @abstractmethod
@@ -90,10 +97,11 @@ class ControlExperiment(ExperimentSuite):
     suite: ControlSuite
     kind: ClassVar[str] = "control"
     supports_selection: ClassVar[bool] = True
+    supports_oracle: ClassVar[bool] = True
 
     @classmethod
     def of(cls, cell: Cell) -> ControlExperiment:
-        return cls(get_suite(cell.suite, n_spurious=cell.n_spurious))
+        return cls(control_suite(cell.suite, cell.n_spurious, dict(cell.suite_options)))
 
     def to_json(self) -> dict[str, Any]:
         return self.suite.to_json()
@@ -137,18 +145,23 @@ class ClinicalExperiment(ExperimentSuite):
 
     suite: ClinicalSuite
     kind: ClassVar[str] = "clinical"
-    reference_methods: ClassVar[tuple[str, ...]] = (table2.CEILING,)
+    supports_selection: ClassVar[bool] = True
+    reference_methods: ClassVar[tuple[str, ...]] = (table2.CEILING, *COLUMN_REFERENCES)
 
     @classmethod
     def of(cls, cell: Cell) -> ClinicalExperiment:
-        return cls(get_clinical_suite(n_patients=cell.n_traj, n_spurious=cell.n_spurious))
+        options = dict(cell.suite_options)
+        return cls(get_clinical_suite(n_patients=cell.n_traj, n_spurious=cell.n_spurious, **options))
 
     def to_json(self) -> dict[str, Any]:
         return self.suite.to_json()
 
     def cohorts(self, cell: Cell) -> list[ClinicalCohorts]:
-        """Each run's hospitals (seed ``r`` for run ``r``)."""
-        return [table2.cohorts(self.suite, seed) for seed in range(cell.runs)]
+        """Each run's hospitals (seed ``r`` for run ``r``), with the columns ``cell``'s method sees."""
+        return [
+            table2.column_cohorts(self.suite, table2.cohorts(self.suite, seed), cell.method)
+            for seed in range(cell.runs)
+        ]
 
     def training_data(self, cell: Cell) -> list[Transitions]:
         return [c.train for c in self.cohorts(cell)]
@@ -157,13 +170,36 @@ class ClinicalExperiment(ExperimentSuite):
         return clinical_rows(table2.policy_rows(policy, self.cohorts(cell), cell.eval_envs))
 
     def reference_rows(self, cell: Cell) -> list[Row] | None:
-        if cell.method not in self.reference_methods:
+        if cell.method != table2.CEILING:
             return None
         return clinical_rows(table2.ceiling_rows(self.suite, self.cohorts(cell)))
 
+    def search(self, cell: Cell) -> Searched:
+        """Model selection on each training hospital's held-out stays (``selection.holdout`` of
+        them); the held-out hospital is scored, never used to select."""
+        if cell.selection.oracle:
+            raise IcilError(
+                f"suite {cell.suite} has no test environment to roll out in: set oracle = false (--no-oracle)"
+            )
+        started = time.perf_counter()
+        data = self.cohorts(cell)
+        collected = time.perf_counter() - started
+        fits, selected, counts, train_s = fit_search(cell, self.suite, [d.train for d in data])
+        rows = []
+        for run, config in enumerate(selected.tolist()):
+            fit = fits[config]
+            scored = clinical_rows(table2.policy_rows(fit.policy.run(run), [data[run]], cell.eval_envs))
+            chosen = {"selection": cell.selection.rule, "config_id": config}
+            rows += [
+                {**row, "run": run, **chosen, "val_loglik": float(fit.val_loglik[run])} for row in scored
+            ]
+        outcome = SearchOutcome(pd.DataFrame(rows), fits, selected, None, None, counts, train_s)
+        return Searched(rows, outcome, collected + train_s)
+
 
 def clinical_rows(rows: list[Row]) -> list[Row]:
-    """Action-matching rows as results-table rows (ACC is also the table's ``action_match``)."""
+    """Action-matching rows as results-table rows (ACC is also the table's ``action_match``), with
+    their bootstrap intervals."""
     return [
         {
             "run": r["run"],
@@ -172,6 +208,7 @@ def clinical_rows(rows: list[Row]) -> list[Row]:
             "acc": r["acc"],
             "auc": r["auc"],
             "apr": r["apr"],
+            **{name: r[name] for name in INTERVAL_NAMES},
         }
         for r in rows
     ]

@@ -174,6 +174,8 @@ def train_expert(
     ``out`` defaults to the shipped expert's directory; ``timesteps`` overrides rl-zoo3's
     ``n_timesteps``.
     """
+    from icil.envs.box2d import require_box2d
+
     gym_id = task_gym_id(task)
     try:
         import torch
@@ -187,6 +189,7 @@ def train_expert(
     n_timesteps = int(timesteps) if timesteps is not None else hyper.n_timesteps
     # Small MLPs train fastest on one thread; more threads only add contention.
     torch.set_num_threads(1)
+    require_box2d(gym_id)
     env = make_vec_env(gym_id, n_envs=hyper.n_envs, seed=seed)
     vec_normalize = None
     if hyper.normalize_kwargs is not None:
