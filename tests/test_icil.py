@@ -350,3 +350,24 @@ def test_compiled_init_programs_are_shared_and_bounded(data) -> None:
     for rep_size in range(1, 41):  # wrapping in jit compiles nothing until called
         _compiled_init(ICIL, ICILConfig(rep_size=rep_size), spec)
     assert _compiled_init.cache_info().currsize == _compiled_init.cache_info().maxsize == 32
+
+
+def test_standardized_dynamics_loss_weighs_each_dimension_by_its_batch_variance() -> None:
+    from icil.algorithms.icil import MIN_DYN_VARIANCE, dynamics_loss
+
+    rng = np.random.default_rng(0)
+    next_obs = rng.normal(size=(64, 3)) * np.array([1.0, 10.0, 1e-4])  # a wide and a near-constant column
+    predicted = next_obs + rng.normal(size=(64, 3))
+    raw = float(dynamics_loss(jnp.asarray(next_obs), jnp.asarray(predicted)))
+    standardized = float(dynamics_loss(jnp.asarray(next_obs), jnp.asarray(predicted), standardized=True))
+    variance = np.maximum(next_obs.var(axis=0), MIN_DYN_VARIANCE)
+    squared = (next_obs - predicted) ** 2
+    assert raw == pytest.approx(squared.sum(axis=1).mean(), rel=1e-5)
+    assert standardized == pytest.approx((squared / variance).sum(axis=1).mean(), rel=1e-5)
+    # the variance is a constant of the loss: the gradient is the raw one, rescaled per dimension
+    grad = jax.grad(lambda p: dynamics_loss(jnp.asarray(next_obs), p, standardized=True))(
+        jnp.asarray(predicted)
+    )
+    np.testing.assert_allclose(grad, 2 * (predicted - next_obs) / variance / len(next_obs), rtol=1e-4)
+    with pytest.raises(IcilError, match="dyn_scale"):
+        ICILConfig(dyn_scale="whitened")

@@ -105,7 +105,11 @@ def diagnosis_cells(suites: Sequence[str], methods: Sequence[str]) -> list[Diagn
         )
     for suite in suites:
         get_suite(suite)  # names the valid suites when one is not
-    return [DiagnosisCell(s, v, m) for s in suites for v in VARIANTS for m in methods]
+    cells = [DiagnosisCell(s, v, m) for s in suites for v in VARIANTS for m in methods]
+    # the most telling cells first, so that a run stopped early has them for every suite:
+    # the paper's test factors before the official ones, BC and ICIL before the others
+    first = {"bc": 0, "icil": 0}
+    return sorted(cells, key=lambda c: (c.variant.test_factors != "uniform", first.get(c.method, 1)))
 
 
 def run_cell(cell: DiagnosisCell, settings: DiagnosisSettings) -> pd.DataFrame:
