@@ -16,15 +16,18 @@ from icil.algorithms.energy import langevin_chain
 from icil.algorithms.gumbel import straight_through_gumbel_softmax
 from icil.algorithms.rcal import RCALConfig, implied_reward, rcal_env_risks, rcal_loss
 from icil.algorithms.valuedice import (
+    ObsMoments,
     ValueDICE,
     ValueDICEConfig,
     log_mean_exp,
     official_nonlinear_surrogate,
     orthogonal_regularization,
 )
+from icil.collect import collect
 from icil.data import Transitions
 from icil.errors import IcilError
 from icil.policy import Policy, from_fit
+from icil.suites import get_suite
 
 BASELINES = ["bc", "bc-irm", "rcal", "rcal-irm", "edm", "edm-irm", "valuedice", "valuedice-irm"]
 
@@ -306,6 +309,41 @@ def test_valuedice_actor_and_nu_networks(width):
     kernel = np.asarray(state.actor.params["params"]["Dense_1"]["kernel"])
     np.testing.assert_allclose(kernel.T @ kernel, np.eye(width), atol=1e-4)
     assert method.phases()[0].batch_size == 2 * 64  # two independent expert batches of 64
+
+
+def test_obs_moments_merge_batches_exactly():
+    rows = np.random.default_rng(0).normal(3.0, 0.01, size=(300, 4)).astype(np.float32)
+    moments = ObsMoments.empty(4)
+    for part in np.split(rows, [64, 128, 250]):
+        moments = moments.merge(jnp.asarray(part))
+    np.testing.assert_allclose(moments.mean, rows.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(moments.var, rows.var(0), rtol=1e-3)
+    assert float(moments.count) == 300
+
+
+def test_valuedice_nu_tells_expert_actions_apart_on_cartpole():
+    """On raw CartPole states (pole angle std 0.006) the GP's unit input gradient leaves nu blind to
+    the features the expert acts on: its implied policy argmin_a nu(x, a) stalls at 0.80-0.82
+    accuracy (seeds 0, 1; ``normalize_states=False``) and the actor follows it. With the official
+    expert-moment normalisation (``normalize_states=True``) it reaches 0.92-0.93 in these 500 updates."""
+    data = collect(get_suite("cartpole"), n_traj=2, seed=0)
+    method = build_method("valuedice", DataSpec.of(data), {"steps": 500, "normalize_states": True})
+    state = jax.tree.map(lambda x: x[0], fit(method, [data], [0], chunk_steps=500).state)
+    params = method.policy_params(state)  # the policy carries the expert moments and applies them
+    np.testing.assert_allclose(params["obs_mean"], data.obs.mean(0), atol=0.05 * data.obs.std(0).max())
+    np.testing.assert_allclose(params["obs_scale"], data.obs.std(0) + 1e-3, rtol=0.1)
+    obs = (jnp.asarray(data.obs) - params["obs_mean"]) / params["obs_scale"]
+    np.testing.assert_allclose(
+        method.logits(params, jnp.asarray(data.obs)),
+        method.policy_network.apply(params["actor"], obs),
+        rtol=1e-6,
+    )
+    nu = [
+        method.nu_values(state.nu.params, jnp.concatenate([obs, jax.nn.one_hot(jnp.full(len(obs), a), 2)], 1))
+        for a in range(2)
+    ]
+    implied = float((jnp.stack(nu, 1).argmin(1) == data.actions).mean())
+    assert implied > 0.87, implied
 
 
 # --------------------------------------------------------------------------- EDM and Gumbel

@@ -27,6 +27,17 @@ runs use about 5e5); ``steps`` and ``hidden_sizes`` are configurable and recorde
 Terminal transitions drop nu(x', a') (the absorbing state's value is taken as 0). Test action:
 argmax g(x), the actor's mode.
 
+``normalize_states=True`` normalises states by the expert mean and std + 1e-3 before both networks,
+as the official ``train_eval.py`` does; the default feeds raw states, as ICIL's baseline does (the
+reference's decision, for comparability; the identifier column then does not map the test id far
+outside the training range), and model selection searches both. This matters: the GP pins nu's input gradient to norm 1, so on raw CartPole states (pole angle std
+0.006) nu cannot tell the expert's action from the actor's near the decision boundary, and actor
+and nu plateau at about 0.8 training accuracy (CartPole N = 20). The engine gives a method no
+data at init, so the moments are the running moments of the expert batches seen so far (exact
+merge of batch moments), which reach the dataset's within a few hundred updates; the policy
+keeps them with the actor's parameters. A test environment is normalised with the training
+moments, so an environment-id feature (0/1 in training) maps a test id 3 to about 5.
+
 ValueDICE-IRM (``ValueDICEIRM``, reference section 6.6): the dummy scale w multiplies the actor's
 logits inside the Gumbel-softmax, a(w) = GS(w g(x)), with the same Gumbel noise for J_e and its
 w-derivative. Per environment
@@ -72,6 +83,7 @@ class ValueDICEConfig(MethodConfig):
     orthogonal_reg: float = 1e-4
     gumbel_temperature: float = 1.0
     adam_eps: float = 1e-7
+    normalize_states: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -107,9 +119,40 @@ class OrthogonalMLP(nn.Module):
         return nn.Dense(self.out_size, use_bias=self.use_output_bias, kernel_init=init)(x)
 
 
+NORMALIZATION_EPS = 1e-3  # official train_eval.py: (s - mean) / (std + 1e-3)
+
+
+class ObsMoments(NamedTuple):
+    """Mean and variance of the expert observations seen so far, and their count."""
+
+    count: jax.Array
+    mean: jax.Array
+    var: jax.Array
+
+    @classmethod
+    def empty(cls, obs_dim: int) -> ObsMoments:
+        return cls(jnp.zeros(()), jnp.zeros(obs_dim), jnp.ones(obs_dim))
+
+    def merge(self, obs: jax.Array) -> ObsMoments:
+        """The moments of the rows seen so far and ``obs`` (Chan et al.'s pairwise merge)."""
+        count = self.count + obs.shape[0]
+        share = obs.shape[0] / count
+        delta = obs.mean(0) - self.mean
+        var = self.var + share * (obs.var(0) - self.var) + share * (1.0 - share) * delta**2
+        return ObsMoments(count, self.mean + share * delta, var)
+
+    def scale(self) -> jax.Array:
+        return jnp.sqrt(self.var) + NORMALIZATION_EPS
+
+
+def normalize(obs: jax.Array, mean: jax.Array, scale: jax.Array) -> jax.Array:
+    return (obs - mean) / scale
+
+
 class ValueDICEState(NamedTuple):
     actor: TrainState
     nu: TrainState
+    obs_moments: ObsMoments | None = None  # None unless ``normalize_states``
 
 
 # --------------------------------------------------------------------------- loss terms
@@ -223,7 +266,10 @@ class ValueDICE(NetworkPolicy):
     def init(self, key: jax.Array) -> ValueDICEState:
         actor_key, nu_key = jax.random.split(key)
         nu_params = self.nu.init(nu_key, jnp.zeros((1, self.spec.obs_dim + self.spec.n_actions)))
-        return ValueDICEState(self.init_policy(actor_key), TrainState.create(self.nu_optimizer, nu_params))
+        moments = ObsMoments.empty(self.spec.obs_dim) if self.config.normalize_states else None
+        return ValueDICEState(
+            self.init_policy(actor_key), TrainState.create(self.nu_optimizer, nu_params), moments
+        )
 
     def phases(self) -> Sequence[Phase]:
         return [Phase("policy", self.config.steps, self.update, 2 * self.config.batch_size)]
@@ -329,6 +375,13 @@ class ValueDICE(NetworkPolicy):
     def update(
         self, state: ValueDICEState, batch: Batch, key: jax.Array, step: jax.Array
     ) -> tuple[ValueDICEState, Metrics]:
+        moments = state.obs_moments
+        if moments is not None:  # normalise with the moments including this batch's rows
+            moments = moments.merge(batch.obs)
+            mean, scale = moments.mean, moments.scale()
+            batch = batch._replace(
+                obs=normalize(batch.obs, mean, scale), next_obs=normalize(batch.next_obs, mean, scale)
+            )
         (nu_loss, actor_loss), pullback, metrics = jax.vjp(
             lambda nu, actor: self.losses(nu, actor, batch, key, step),
             state.nu.params,
@@ -341,11 +394,24 @@ class ValueDICE(NetworkPolicy):
         new_state = ValueDICEState(
             state.actor.apply_gradients(self.optimizer, actor_grads),
             state.nu.apply_gradients(self.nu_optimizer, nu_grads),
+            moments,
         )
         return new_state, {"loss": nu_loss, "actor_loss": actor_loss, **metrics}
 
     def policy_params(self, state: ValueDICEState) -> Params:
-        return state.actor.params
+        """The actor's parameters, with the observation moments where states are normalised."""
+        if state.obs_moments is None:
+            return state.actor.params
+        moments = state.obs_moments
+        return {"actor": state.actor.params, "obs_mean": moments.mean, "obs_scale": moments.scale()}
+
+    def logits(self, params: Params, obs: jax.Array) -> jax.Array:
+        """The actor's logits, on observations normalised by the moments in ``params`` if kept."""
+        if not self.config.normalize_states:
+            return self.policy_network.apply(params, obs)
+        return self.policy_network.apply(
+            params["actor"], normalize(obs, params["obs_mean"], params["obs_scale"])
+        )
 
 
 @dataclass(frozen=True)
