@@ -170,6 +170,9 @@ CASES = [
         args("reproduce", "table2-paper", "--eval-envs", "x", "--out", "{tmp}/o"),
         "has no environment x",
     ),
+    ("diagnose-method", args("diagnose", "--methods", "gail", "--out", "{tmp}/d"), "unknown method(s) gail"),
+    ("diagnose-suite", args("diagnose", "--suite", "pong", "--out", "{tmp}/d"), "unknown suite 'pong'"),
+    ("diagnose-runs", args("diagnose", "--runs", "0", "--out", "{tmp}/d"), "--runs must be at least 1"),
     ("experts-episodes", args("experts", "evaluate", "cartpole", "--episodes", "0"), "--episodes must be"),
     ("experts-seed", args("experts", "evaluate", "cartpole", "--seed", "-1"), "--seed must be"),
     (
