@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from rich.console import Console
@@ -118,3 +118,31 @@ def sweep_progress(title: str, console: Console | None = None) -> Iterator[_Cell
         disable=not console.is_terminal,
     ) as progress:
         yield _CellReporter(progress, progress.add_task(title, total=None))
+
+
+@contextlib.contextmanager
+def progress_bar(
+    title: str, total: int, console: Console | None = None
+) -> Iterator[Callable[[int, str], None]]:
+    """A bar of ``total`` units in a terminal, a log line every ``LOG_EVERY_S`` otherwise; yields
+    ``advance(done, text)``, which sets the units done so far and a status text."""
+    console = console or Console()
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[status]}"),
+        console=console,
+        disable=not console.is_terminal,
+    ) as progress:
+        task = progress.add_task(title, total=total, status="")
+        logged = [time.perf_counter()]
+
+        def advance(done: int, text: str) -> None:
+            progress.update(task, completed=done, status=escape(text))
+            if not console.is_terminal and time.perf_counter() - logged[0] > LOG_EVERY_S:
+                console.print(f"{escape(title)}: {done:,}/{total:,} {escape(text)}", highlight=False)
+                logged[0] = time.perf_counter()
+
+        yield advance
