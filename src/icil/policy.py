@@ -50,14 +50,19 @@ class Policy:
         return len(self.seeds)
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
-        """Logits ``(runs, n, actions)`` for observations ``(runs, n, d)``, or ``(n, d)`` for all runs."""
-        obs = np.asarray(obs, dtype=np.float32)
-        if obs.ndim == 2:
+        """Logits ``(runs, n, actions)`` for observations ``(runs, n, d)``, or ``(n, d)`` for all runs
+        (frame policies: uint8 stacks ``(runs, n, 4, 84, 84)`` or ``(n, 4, 84, 84)``)."""
+        spec = self.method.spec
+        if spec.is_frames and np.asarray(obs).dtype != np.uint8:
+            raise IcilError(f"a policy on frames takes uint8 frame stacks, got {np.asarray(obs).dtype}")
+        obs = np.asarray(obs, dtype=np.uint8 if spec.is_frames else np.float32)
+        shape = spec.input_shape
+        if obs.ndim == len(shape) + 1:
             obs = np.broadcast_to(obs, (self.n_runs, *obs.shape))
-        if obs.ndim != 3 or obs.shape[0] != self.n_runs or obs.shape[2] != self.method.spec.obs_dim:
+        if obs.ndim != len(shape) + 2 or obs.shape[0] != self.n_runs or obs.shape[2:] != shape:
             raise IcilError(
                 f"observations of shape {obs.shape} do not fit a policy of {self.n_runs} run(s) "
-                f"on {self.method.spec.obs_dim}-dimensional observations"
+                f"on observations of shape {shape}"
             )
         program = _logits_program(type(self.method), self.method.config, self.method.spec)
         return np.asarray(program(self.params, jnp.asarray(obs)))
@@ -196,6 +201,7 @@ class Policy:
                 "obs_dim": self.method.spec.obs_dim,
                 "n_actions": self.method.spec.n_actions,
                 "env_names": list(self.method.spec.env_names),
+                **({"obs_shape": list(self.method.spec.obs_shape)} if self.method.spec.is_frames else {}),
             },
             "seeds": list(self.seeds),
             "info": dict(self.info),
@@ -272,10 +278,18 @@ def _parse_spec(spec: Any, file: Path) -> DataSpec:
     names = spec["env_names"]
     if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
         raise IcilError(f"{file}: field 'spec.env_names' must be a non-empty list of names, got {names!r}")
+    shape = spec.get("obs_shape")
+    if shape is not None:
+        if not isinstance(shape, list) or shape != [4, 84, 84]:
+            raise IcilError(
+                f"{file}: field 'spec.obs_shape' must be [4, 84, 84] (frame stacks), got {shape!r}"
+            )
+        shape = tuple(shape)
     return DataSpec(
         obs_dim=json_int(spec["obs_dim"], file, "spec.obs_dim", 1),
         n_actions=json_int(spec["n_actions"], file, "spec.n_actions", 1),
         env_names=tuple(names),
+        obs_shape=shape,
     )
 
 

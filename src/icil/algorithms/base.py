@@ -25,6 +25,7 @@ import numpy as np
 
 from icil.data import Transitions
 from icil.errors import IcilError
+from icil.frame_data import FrameTransitions
 
 Params = Any
 State = Any
@@ -120,14 +121,30 @@ class DataSpec:
     obs_dim: int
     n_actions: int
     env_names: tuple[str, ...]
+    obs_shape: tuple[int, ...] | None = None
+    """Frame stacks (``(4, 84, 84)`` uint8, ``icil.frame_data``); None for vectors ``(obs_dim,)``."""
 
     @property
     def n_envs(self) -> int:
         return len(self.env_names)
 
+    @property
+    def is_frames(self) -> bool:
+        return self.obs_shape is not None
+
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        """The shape of one observation as the networks see it."""
+        return self.obs_shape if self.obs_shape is not None else (self.obs_dim,)
+
+    def example_input(self) -> jax.Array:
+        """One all-zero observation ``(1, *input_shape)`` of the right dtype, to initialise networks."""
+        return jnp.zeros((1, *self.input_shape), dtype=jnp.uint8 if self.is_frames else jnp.float32)
+
     @classmethod
-    def of(cls, transitions: Transitions) -> DataSpec:
-        return cls(transitions.obs_dim, transitions.n_actions, transitions.env_names)
+    def of(cls, transitions: Transitions | FrameTransitions) -> DataSpec:
+        shape = getattr(transitions, "obs_shape", None)
+        return cls(transitions.obs_dim, transitions.n_actions, transitions.env_names, shape)
 
 
 class Batch(NamedTuple):
@@ -166,10 +183,16 @@ class Method(abc.ABC):
     needs_every_env: ClassVar[bool] = False
     """Set by methods with per-environment modules: they need two or more training environments,
     each with transitions (a missing one would be filled from another's rows)."""
+    runs_on_frames: ClassVar[bool] = False
+    """Set by methods whose networks take frame stacks (appendix E's CNN) as well as vectors."""
 
     def __init__(self, config: MethodConfig, spec: DataSpec) -> None:
         if not isinstance(config, self.Config):
             raise IcilError(f"{self.name} needs a {self.Config.__name__}, got {type(config).__name__}")
+        if spec.is_frames and not self.runs_on_frames:
+            raise IcilError(
+                f"{self.name} does not run on frame stacks (pixels) yet; it takes vector observations"
+            )
         self.config = config
         self.spec = spec
 
@@ -194,20 +217,25 @@ class Method(abc.ABC):
 
 
 class RunData(NamedTuple):
-    """The runs' datasets padded to one length and stacked on a leading run axis."""
+    """The runs' datasets padded to one length and stacked on a leading run axis.
 
-    obs: jax.Array  # (R, N, d)
+    For frame data ``obs`` and ``next_obs`` hold each row's 4 frame indices ``(R, N, 4)`` into
+    ``frames`` ``(R, F, 84, 84)``, and a mini-batch gathers its stacks from them.
+    """
+
+    obs: jax.Array  # (R, N, d), or (R, N, 4) frame indices
     actions: jax.Array  # (R, N)
-    next_obs: jax.Array  # (R, N, d)
+    next_obs: jax.Array  # (R, N, d), or (R, N, 4) frame indices
     terminated: jax.Array  # (R, N)
     env_ids: jax.Array  # (R, N)
     n_valid: jax.Array  # (R,)
     by_env: jax.Array  # (R, N) row indices sorted by environment
     env_start: jax.Array  # (R, E) first position of each environment in by_env
     env_count: jax.Array  # (R, E)
+    frames: jax.Array | None = None  # (R, F, 84, 84) uint8, frame data only
 
 
-def stack_runs(datasets: Sequence[Transitions], spec: DataSpec) -> RunData:
+def stack_runs(datasets: Sequence[Transitions | FrameTransitions], spec: DataSpec) -> RunData:
     """Pad and stack one dataset per run; padded rows are never sampled."""
     for index, data in enumerate(datasets):
         if DataSpec.of(data) != spec:
@@ -216,12 +244,19 @@ def stack_runs(datasets: Sequence[Transitions], spec: DataSpec) -> RunData:
             raise IcilError(f"run {index}: dataset {data.source} is empty")
     length = max(len(d) for d in datasets)
 
-    def pad(array: np.ndarray) -> np.ndarray:
-        widths = [(0, length - len(array))] + [(0, 0)] * (array.ndim - 1)
+    def pad(array: np.ndarray, to: int = length) -> np.ndarray:
+        widths = [(0, to - len(array))] + [(0, 0)] * (array.ndim - 1)
         return np.pad(array, widths)
 
+    frame_fields = {"obs": "obs_frames", "next_obs": "next_frames"} if spec.is_frames else {}
+
     def stacked(name: str) -> jax.Array:
-        return jnp.asarray(np.stack([pad(getattr(d, name)) for d in datasets]))
+        return jnp.asarray(np.stack([pad(getattr(d, frame_fields.get(name, name))) for d in datasets]))
+
+    frames = None
+    if spec.is_frames:
+        n_frames = max(len(d.frames) for d in datasets)
+        frames = jnp.asarray(np.stack([pad(d.frames, n_frames) for d in datasets]))
 
     by_env, starts, counts = [], [], []
     for data in datasets:
@@ -240,6 +275,7 @@ def stack_runs(datasets: Sequence[Transitions], spec: DataSpec) -> RunData:
         by_env=jnp.asarray(np.stack(by_env), dtype=jnp.int32),
         env_start=jnp.asarray(np.stack(starts), dtype=jnp.int32),
         env_count=jnp.asarray(np.stack(counts), dtype=jnp.int32),
+        frames=frames,
     )
 
 
@@ -253,10 +289,13 @@ def sample_batch(data: RunData, key: jax.Array, batch_size: int, balanced_envs: 
         index = data.by_env[position.reshape(-1)]
     else:
         index = jax.random.randint(key, (batch_size,), 0, data.n_valid)
+    obs, next_obs = data.obs[index], data.next_obs[index]
+    if data.frames is not None:  # frame indices (B, 4) -> stacks (B, 4, 84, 84)
+        obs, next_obs = data.frames[obs], data.frames[next_obs]
     return Batch(
-        obs=data.obs[index],
+        obs=obs,
         actions=data.actions[index],
-        next_obs=data.next_obs[index],
+        next_obs=next_obs,
         terminated=data.terminated[index],
         env_ids=data.env_ids[index],
     )
@@ -479,12 +518,41 @@ _PROGRAMS: OrderedDict[tuple, Callable] = OrderedDict()
 _MAX_PROGRAMS = 64  # a sweep compiles a few programs per cell; the least recently used are dropped
 
 
+FRAME_BLOCK = 10
+"""Updates per compiled block on frame data. XLA's CPU backend runs convolutions inside a loop
+(``lax.scan``) about 16x slower than outside one (BC's CNN, 2 runs of 32 frame stacks: 2.4 s per
+update in a scan, 0.16 s unrolled), so on frames a chunk is a Python loop over fully unrolled
+blocks of this many updates."""
+
+
 def _chunk_program(method: Method, phase: Phase, length: int) -> Callable:
-    """``jit(vmap(scan))`` of ``length`` updates, cached per method config, phase and length.
+    """``length`` updates of every run: one ``jit(vmap(scan))`` on vectors, unrolled blocks on frames."""
+    if not method.spec.is_frames:
+        return _scan_program(method, phase, length, unroll=False)
+    blocks = [FRAME_BLOCK] * (length // FRAME_BLOCK) + (
+        [length % FRAME_BLOCK] if length % FRAME_BLOCK else []
+    )
+
+    def run(state: State, key: jax.Array, data: RunData, first_step: jax.Array):
+        done, total = 0, None
+        for size in blocks:
+            state, key, metrics = _scan_program(method, phase, size, unroll=True)(
+                state, key, data, first_step + done
+            )
+            weighted = jax.tree.map(lambda m, size=size: m * size, metrics)
+            total = weighted if total is None else jax.tree.map(jnp.add, total, weighted)
+            done += size
+        return state, key, jax.tree.map(lambda m: m / length, total)
+
+    return run
+
+
+def _scan_program(method: Method, phase: Phase, length: int, unroll: bool) -> Callable:
+    """``jit(vmap(scan))`` of ``length`` updates, cached per method config, phase, length and unrolling.
 
     jit compiles it once per device it is called on (its inputs are committed to that device).
     """
-    cache_key = (type(method), method.config, method.spec, phase.name, length)
+    cache_key = (type(method), method.config, method.spec, phase.name, length, unroll)
     if cache_key in _PROGRAMS:
         _PROGRAMS.move_to_end(cache_key)
         return _PROGRAMS[cache_key]
@@ -498,7 +566,7 @@ def _chunk_program(method: Method, phase: Phase, length: int) -> Callable:
             return (state, key), metrics
 
         steps = first_step + jnp.arange(length, dtype=jnp.int32)
-        (state, key), metrics = jax.lax.scan(one_step, (state, key), steps)
+        (state, key), metrics = jax.lax.scan(one_step, (state, key), steps, unroll=unroll)
         return state, key, jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
     program = jax.jit(jax.vmap(run, in_axes=(0, 0, 0, None)))

@@ -2,7 +2,8 @@
 
     L_BC(theta) = 1/B sum_i -log pi_theta(a_i | x_i)
 
-Policy: a 2x64 ELU MLP giving action logits; Adam 1e-3, batch 64, 10k updates (paper appendix E).
+Policy: a 2x64 ELU MLP giving action logits (on frames, appendix E's CNN); Adam 1e-3, batch 64,
+10k updates (paper appendix E).
 
 BC-IRM (``BCIRM``, appendix D, reference section 6.3) trains the same network on the IRM-v1
 objective with R_e(w) = CE_e(w f_theta(x), a) on per-environment batches:
@@ -41,6 +42,7 @@ def bc_env_risks(logits: jax.Array, actions: jax.Array, masks: jax.Array, w: jax
 class BC(SingleLossPolicy):
     name = "bc"
     Config = BCConfig
+    runs_on_frames = True
 
     def loss(self, params: Params, batch: Batch, step: jax.Array) -> tuple[jax.Array, Metrics]:
         """L_BC, or (BC-IRM) its IRM-v1 objective over ``bc_env_risks``."""

@@ -21,11 +21,10 @@ from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 import optax
 
 from icil.algorithms.base import Batch, DataSpec, Method, MethodConfig, Metrics, Params, Phase
-from icil.algorithms.nets import MLP
+from icil.algorithms.nets import observation_network
 
 
 class TrainState(NamedTuple):
@@ -106,14 +105,14 @@ class NetworkPolicy(Method):
         self.optimizer = self.build_optimizer()
 
     def build_policy_network(self) -> nn.Module:
-        return MLP(self.config.hidden_sizes, self.spec.n_actions)
+        return observation_network(self.spec.is_frames, self.config.hidden_sizes, self.spec.n_actions)
 
     def build_optimizer(self) -> optax.GradientTransformation:
         return optax.adam(self.config.learning_rate)
 
     def init_policy(self, key: jax.Array) -> TrainState:
         """Fresh policy parameters and their optimiser state."""
-        params = self.policy_network.init(key, jnp.zeros((1, self.spec.obs_dim)))
+        params = self.policy_network.init(key, self.spec.example_input())
         return TrainState.create(self.optimizer, params)
 
     def init(self, key: jax.Array) -> Any:

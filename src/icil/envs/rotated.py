@@ -28,10 +28,9 @@ from functools import cache
 import numpy as np
 
 from icil.errors import IcilError
+from icil.frame_data import FRAME_SHAPE, STACK
 
 RAW_SHAPE = (210, 160)
-FRAME_SHAPE = (84, 84)
-STACK = 4
 FIRE = 1
 NOOP = 0
 ATARI_INSTALL = "pip install 'icil[atari]'"

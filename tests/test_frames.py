@@ -1,0 +1,124 @@
+"""Demonstrations on pixels: frames from the real emulator stored once and stacked on the fly, the
+dataset format, the engine's mini-batches and BC's CNN trained on them."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+pytest.importorskip("ale_py")
+
+from icil.algorithms import build_method
+from icil.algorithms.base import DataSpec, fit, sample_batch, stack_runs
+from icil.collect_frames import collect_frame_demonstrations
+from icil.envs.rotated import AtariSettings
+from icil.errors import IcilError
+from icil.frame_data import FrameTransitions, load_frame_dataset, save_frame_dataset
+from icil.policy import Policy
+
+CAMERAS = {"train0": 10.0, "train1": -10.0}
+
+
+def random_act(stacks: np.ndarray) -> np.ndarray:
+    # a fixed function of the frames, so collection is reproducible
+    return (stacks[:, -1].astype(np.int64).sum(axis=(1, 2)) % 9).astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def demos() -> FrameTransitions:
+    return collect_frame_demonstrations(
+        random_act, AtariSettings(), CAMERAS, n_traj=2, seed=0, n_actions=9, max_steps=30
+    )
+
+
+def test_frames_are_stored_once_and_stacked_per_episode(demos):
+    assert len(demos) == 2 * 2 * 30 and demos.env_counts().tolist() == [60, 60]
+    assert len(demos.frames) == 1 + 4 * 31  # the blank, then each game's 31 frames once
+    obs, next_obs = demos.obs, demos.next_obs
+    assert obs.shape == (120, 4, 84, 84) and obs.dtype == np.uint8
+    starts = np.flatnonzero(demos.timesteps == 0)
+    assert len(starts) == 4
+    for start in starts:
+        assert not obs[start, :3].any() and obs[start, 3].any()  # zeros before the first frame
+        episode = slice(start, start + 30)
+        assert np.array_equal(next_obs[episode][:-1], obs[episode][1:])
+        assert np.array_equal(obs[start + 5, :3], obs[start + 4, 1:])
+    assert not demos.terminated.any() and demos.truncated[demos.timesteps == 29].all()
+    # the two cameras see the same kind of game through different rotations
+    assert not np.array_equal(demos.for_env("train0").obs[0], demos.for_env("train1").obs[0])
+
+
+def test_collection_is_seeded(demos):
+    again = collect_frame_demonstrations(
+        random_act, AtariSettings(), CAMERAS, n_traj=2, seed=0, n_actions=9, max_steps=30
+    )
+    assert np.array_equal(again.obs, demos.obs) and np.array_equal(again.actions, demos.actions)
+    other = collect_frame_demonstrations(
+        random_act, AtariSettings(), CAMERAS, n_traj=2, seed=1, n_actions=9, max_steps=30
+    )
+    assert not np.array_equal(other.obs, demos.obs)
+
+
+def test_dataset_round_trip_and_bad_files(demos, tmp_path):
+    path = save_frame_dataset(tmp_path / "beamrider", demos, {"suite": {"name": "beamrider"}})
+    loaded = load_frame_dataset(path).transitions
+    assert np.array_equal(loaded.obs, demos.obs) and np.array_equal(loaded.next_obs, demos.next_obs)
+    assert np.array_equal(loaded.actions, demos.actions) and np.array_equal(loaded.env_ids, demos.env_ids)
+    with pytest.raises(IcilError, match="not empty"):
+        save_frame_dataset(path, demos, {})
+    manifest = json.loads((path / "manifest.json").read_text())
+    (path / "manifest.json").write_text(json.dumps({**manifest, "observation": "vectors"}))
+    with pytest.raises(IcilError, match="not a frame dataset"):
+        load_frame_dataset(path)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    (path / "train1.npz").write_bytes(b"garbage")
+    with pytest.raises(IcilError, match=r"train1\.npz: not a readable \.npz"):
+        load_frame_dataset(path)
+
+
+def test_bad_frame_transitions_name_the_field(demos):
+    rows = demos.row_arrays()
+    names = {"env_names": demos.env_names, "n_actions": 9}
+    bad_index = rows["obs_frames"].copy()
+    bad_index[7, 2] = len(demos.frames)
+    with pytest.raises(IcilError, match=r"'obs_frames' names frames outside .* rows 7"):
+        FrameTransitions(demos.frames, **{**rows, "obs_frames": bad_index}, **names)
+    lit = demos.frames.copy()
+    lit[0, 0, 0] = 1
+    with pytest.raises(IcilError, match="blank"):
+        FrameTransitions(lit, **rows, **names)
+    with pytest.raises(IcilError, match="'frames' must be uint8"):
+        FrameTransitions(demos.frames.astype(np.float32), **rows, **names)
+
+
+def test_mini_batches_gather_the_stacks(demos):
+    spec = DataSpec.of(demos)
+    assert spec.obs_shape == (4, 84, 84)
+    data = jax.tree.map(lambda x: x[0], stack_runs([demos], spec))
+    key = jax.random.PRNGKey(3)
+    batch = sample_batch(data, key, 16, balanced_envs=False)
+    index = np.asarray(jax.random.randint(key, (16,), 0, data.n_valid))  # sample_batch's own draw
+    assert np.array_equal(np.asarray(batch.obs), demos.obs[index])
+    assert np.array_equal(np.asarray(batch.next_obs), demos.next_obs[index])
+    assert np.array_equal(np.asarray(batch.actions), demos.actions[index])
+
+
+def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
+    spec = DataSpec.of(demos)
+    bc = build_method("bc", spec, {"steps": 60, "batch_size": 32})
+    result = fit(bc, [demos], seeds=[0, 1], chunk_steps=20)
+    accuracy = np.asarray([entry["accuracy"] for entry in result.history])
+    assert accuracy[-1].mean() > accuracy[0].mean() + 0.1  # it learns the frames -> action function
+    policy = Policy(bc, jax.vmap(bc.policy_params)(result.state), (0, 1))
+    policy.save(tmp_path / "policy")
+    loaded = Policy.load(tmp_path / "policy")
+    assert loaded.method.spec == spec
+    actions = loaded.act(demos.obs[:10])
+    assert actions.shape == (2, 10) and np.array_equal(actions, policy.act(demos.obs[:10]))
+    with pytest.raises(IcilError, match="uint8 frame stacks"):
+        loaded.act(demos.obs[:10].astype(np.float32))
+    with pytest.raises(IcilError, match="does not run on frame stacks"):
+        build_method("rcal", spec, {})
