@@ -73,7 +73,9 @@ def collect_frame_demonstrations(
         raise IcilError(f"n_traj must be at least 1, got {n_traj}")
     builders = []
     for env_id, degrees in enumerate(cameras.values()):
-        seeds = np.array([np.random.SeedSequence([seed, env_id, j]).generate_state(1)[0] for j in range(n_traj)])
+        seeds = np.array(
+            [np.random.SeedSequence([seed, env_id, j]).generate_state(1)[0] for j in range(n_traj)]
+        )
         builder = EpisodeFrames()
         for episode, game in enumerate(record_games(act, settings, degrees, seeds, max_steps)):
             builder.add_episode(
