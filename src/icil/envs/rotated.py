@@ -65,23 +65,30 @@ class AtariSettings:
 
 
 @cache
-def _area_weights(n_in: int, n_out: int, transposed: bool = False) -> np.ndarray:  # cached: never written to
-    """``(n_out, n_in)`` (or, contiguous, ``(n_in, n_out)``) weights of area averaging along one axis: each output pixel is the mean of
-    the input interval it covers, input pixels cut by its edges counted by the fraction inside."""
-    scale = n_in / n_out
-    weights = np.zeros((n_out, n_in))
-    for o in range(n_out):
-        lo, hi = o * scale, (o + 1) * scale
-        for i in range(int(np.floor(lo)), int(np.ceil(hi))):
-            weights[o, i] = min(hi, i + 1) - max(lo, i)
-    weights /= scale
-    return np.ascontiguousarray(weights.T) if transposed else weights  # a strided view is 30x slower
+def _area_bounds(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:  # cached: never written to
+    """Where output pixel ``o``'s interval ``[o s, (o + 1) s)`` (``s = n_in / n_out``) starts and ends
+    along one axis, as (whole input pixel, fraction of the next) pairs for the running sum."""
+    edges = np.arange(n_out + 1) * (n_in / n_out)
+    whole = np.minimum(np.floor(edges).astype(np.int64), n_in - 1)
+    return whole, edges - whole
+
+
+def _area_mean(values: np.ndarray, axis: int, n_out: int) -> np.ndarray:
+    """Area averaging along ``axis``: the integral of the piecewise-constant image between each
+    output pixel's edges, from a running sum (exact; no BLAS, so no thread contention)."""
+    n_in = values.shape[axis]
+    whole, fraction = _area_bounds(n_in, n_out)
+    values = np.moveaxis(values, axis, 0)
+    running = np.concatenate([np.zeros((1, *values.shape[1:])), np.cumsum(values, axis=0)])
+    integral = running[whole] + fraction.reshape(-1, *[1] * (values.ndim - 1)) * values[whole]
+    return np.moveaxis(np.diff(integral, axis=0) * (n_out / n_in), 0, axis)
 
 
 def downsample(frame: np.ndarray, shape: tuple[int, int] = FRAME_SHAPE) -> np.ndarray:
-    """Area-average a grayscale frame ``(H, W)`` uint8 to ``shape``, rounded to uint8."""
-    rows, cols = _area_weights(frame.shape[0], shape[0]), _area_weights(frame.shape[1], shape[1], True)
-    return np.clip(np.rint(rows @ frame.astype(np.float64) @ cols), 0, 255).astype(np.uint8)
+    """Area-average a grayscale frame ``(H, W)`` uint8 to ``shape``, rounded to uint8 (OpenCV's
+    ``INTER_AREA`` for this shrinking)."""
+    rows = _area_mean(frame.astype(np.float64), 0, shape[0])
+    return np.clip(np.rint(_area_mean(rows, 1, shape[1])), 0, 255).astype(np.uint8)
 
 
 def rotate(frame: np.ndarray, degrees: float) -> np.ndarray:
