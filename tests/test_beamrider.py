@@ -128,12 +128,18 @@ def test_generalized_advantages_stop_at_episode_ends():
     assert np.allclose(got[:, 0], [a0, a1, a2])
 
 
+def needs_torch() -> None:
+    pytest.importorskip("torch", reason="the expert's PPO trains with PyTorch (the experts extra)")
+
+
 TINY = PPOSettings(
     total_steps=3 * 2 * 16, n_envs=2, n_steps=16, network=CNNShape(filters=(4, 8, 8), hidden=16)
 )
 
 
+@pytest.mark.experts
 def test_ppo_trains_resumes_and_exports(tmp_path):
+    needs_torch()
     run, expert_dir = tmp_path / "run", tmp_path / "expert"
     rows = []
     train_atari_ppo("beamrider", run, TINY, budget_s=0.0, on_update=rows.append)
@@ -161,10 +167,12 @@ def test_ppo_trains_resumes_and_exports(tmp_path):
         )
 
 
+@pytest.mark.experts
 def test_bad_checkpoints_and_weights_are_refused(tmp_path):
+    needs_torch()
     run = tmp_path / "run"
     train_atari_ppo("beamrider", run, TINY, budget_s=0.0, export_to=tmp_path / "expert")
-    (run / "checkpoint.msgpack").write_bytes(b"not msgpack")
+    (run / "checkpoint.npz").write_bytes(b"not an archive")
     with pytest.raises(IcilError, match="cannot restore the checkpoint"):
         train_atari_ppo("beamrider", run, TINY)
     (run / "progress.json").write_text("{")
@@ -181,3 +189,23 @@ def test_bad_checkpoints_and_weights_are_refused(tmp_path):
         load_atari_expert("beamrider", tmp_path / "nowhere")
     with pytest.raises(IcilError, match="unknown Atari task"):
         load_atari_expert("pong", tmp_path / "expert")
+
+
+@pytest.mark.experts
+def test_the_exported_expert_is_the_trained_network():
+    needs_torch()
+    import torch
+
+    from icil.experts.atari import AtariExpert
+    from icil.experts.ppo_atari import actor_critic, jax_params
+
+    shape = CNNShape(filters=(4, 8, 8), hidden=16)
+    torch.manual_seed(0)
+    net = actor_critic(shape)
+    for parameter in net.parameters():  # PPO's init zeroes the biases and shrinks the policy head
+        torch.nn.init.normal_(parameter, std=0.2)
+    frames = np.random.default_rng(0).integers(0, 256, size=(5, 4, 84, 84)).astype(np.uint8)
+    with torch.no_grad():
+        expected = net(torch.from_numpy(frames))[0].numpy()
+    expert = AtariExpert("beamrider", shape, jax_params(net), AtariSettings())
+    assert np.allclose(expert.logits(frames), expected, atol=1e-4)

@@ -5,21 +5,27 @@ each per rollout, 4 epochs of 4 minibatches, Adam 2.5e-4 and clip range 0.1 both
 to 0, entropy 0.01, value 0.5, gradient norm 0.5, gamma 0.99, GAE lambda 0.95, rewards clipped to
 their sign for learning, a lost life ends the value's bootstrap but not the game.
 
+The network is ``icil.experts.atari.ActorCritic`` in PyTorch (the ``experts`` extra): on this CPU
+PyTorch's convolutions train it 2.2x faster than XLA's (110 against 243 ms per minibatch of 256),
+and the expert is exported to the JAX network's arrays, so acting needs no PyTorch.
+
 The games are ale-py's ``AtariVectorEnv`` (C++, its own threads) with the preprocessing of
 ``icil.envs.rotated.AtariSettings``; its frames equal icil's upright camera to within one grey level,
 so the expert acts on icil's environments as it was trained.
 
 Everything needed to go on is saved under ``OUT`` every few minutes and when stopped:
-``checkpoint.msgpack`` (parameters and Adam moments, Flax msgpack: no pickle), ``progress.json``
-(update, steps, wall time, recent game scores, settings) and ``learning_curve.csv`` (one row per
-update: steps, steps per second, CPU seconds per wall second, mean game score of the last 100
-games, losses). A resumed run restarts its games from fresh seeds, so it is not bit-identical to
-one that never stopped; each update's randomness comes from ``(seed, update)`` alone.
+``checkpoint.npz`` (the network's and Adam's tensors, read with ``allow_pickle=False``),
+``progress.json`` (update, steps, wall time, recent game scores, settings) and
+``learning_curve.csv`` (one row per update: steps, steps per second, CPU seconds per wall second,
+mean game score of the last 100 games, losses). A resumed run restarts its games from fresh seeds,
+so it is not bit-identical to one that never stopped; each update's randomness comes from
+``(seed, update)`` alone.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import time
@@ -27,25 +33,23 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-import optax
-from flax import serialization
 
 from icil.envs.rotated import STACK, require_ale
 from icil.errors import IcilError
-from icil.experts.atari import ATARI_TASKS, ActorCritic, CNNShape, init_params, save_atari_expert
+from icil.experts.atari import ATARI_TASKS, CNNShape, save_atari_expert
 from icil.io import atomic_write
 
-CHECKPOINT_FILE = "checkpoint.msgpack"
+CHECKPOINT_FILE = "checkpoint.npz"
 PROGRESS_FILE = "progress.json"
 CURVE_FILE = "learning_curve.csv"
 CURVE_COLUMNS = (
     "update", "env_steps", "wall_s", "steps_per_s", "cpu_per_wall", "games", "score_mean100",
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "learning_rate",
 )  # fmt: skip
+TORCH_MISSING = "training the beamrider expert needs PyTorch (the experts extra): make install-experts"
 
 
 @dataclass(frozen=True)
@@ -87,12 +91,107 @@ class PPOSettings:
 # --------------------------------------------------------------------------- the algorithm
 
 
-def policy_step(params: dict, shape: CNNShape, frames: jax.Array, key: jax.Array) -> tuple[jax.Array, ...]:
-    """Sample actions from pi(.|frames); their log-probabilities and the state values."""
-    logits, value = ActorCritic(shape).apply({"params": params}, frames)
-    actions = jax.random.categorical(key, logits)
-    logp = jnp.take_along_axis(jax.nn.log_softmax(logits), actions[:, None], axis=1)[:, 0]
-    return actions, logp, value
+def _torch() -> Any:
+    try:
+        import torch
+    except ImportError:
+        raise IcilError(TORCH_MISSING) from None
+    return torch
+
+
+def actor_critic(shape: CNNShape) -> Any:
+    """``icil.experts.atari.ActorCritic`` as a torch module: the same layers, PPO's orthogonal init."""
+    torch = _torch()
+    nn = torch.nn
+
+    class ActorCritic(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            f1, f2, f3 = shape.filters
+            self.convs = nn.ModuleList(
+                [nn.Conv2d(STACK, f1, 8, 4), nn.Conv2d(f1, f2, 4, 2), nn.Conv2d(f2, f3, 3, 1)]
+            )
+            self.hidden = nn.Linear(f3 * 7 * 7, shape.hidden)
+            self.policy = nn.Linear(shape.hidden, shape.n_actions)
+            self.value = nn.Linear(shape.hidden, 1)
+            for layer, gain in [
+                *((c, 2**0.5) for c in self.convs),
+                (self.hidden, 2**0.5),
+                (self.policy, 0.01),
+                (self.value, 1.0),
+            ]:
+                nn.init.orthogonal_(layer.weight, gain)
+                nn.init.zeros_(layer.bias)
+
+        def forward(self, frames):
+            x = frames.float() / 255.0
+            for conv in self.convs:
+                x = torch.relu(conv(x))
+            x = torch.relu(self.hidden(x.flatten(1)))
+            return self.policy(x), self.value(x)[:, 0]
+
+    return ActorCritic()
+
+
+def ppo_loss(net: Any, batch: dict, clip: float, settings: PPOSettings) -> tuple[Any, dict]:
+    """L = -E[min(r A, clip(r, 1-eps, 1+eps) A)] + c_v E[(V - R)^2] - c_e E[H(pi)], r = pi / pi_old."""
+    torch = _torch()
+    logits, value = net(batch["frames"])
+    log_probs = torch.log_softmax(logits, dim=1)
+    logp = log_probs.gather(1, batch["actions"][:, None])[:, 0]
+    log_ratio = logp - batch["logp"]
+    ratio = log_ratio.exp()
+    advantages = batch["advantages"]
+    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    policy_loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip, 1 + clip)).mean()
+    value_loss = ((batch["returns"] - value) ** 2).mean()
+    entropy = -(log_probs.exp() * log_probs).sum(dim=1).mean()
+    loss = policy_loss + settings.vf_coef * value_loss - settings.ent_coef * entropy
+    with torch.no_grad():
+        metrics = {
+            "policy_loss": policy_loss.item(),
+            "value_loss": value_loss.item(),
+            "entropy": entropy.item(),
+            "approx_kl": ((ratio - 1) - log_ratio).mean().item(),
+            "clip_fraction": ((ratio - 1).abs() > clip).float().mean().item(),
+        }
+    return loss, metrics
+
+
+def ppo_update(
+    net: Any, optimizer: Any, batch: dict, lr: float, clip: float, settings: PPOSettings, rng
+) -> dict:
+    """``n_epochs`` passes over the rollout in shuffled minibatches; the mean of their metrics."""
+    torch = _torch()
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    size = len(batch["actions"])
+    minibatch = size // settings.n_minibatches
+    tensors = {k: torch.from_numpy(v) for k, v in batch.items()}
+    sums: dict[str, float] = {}
+    for _ in range(settings.n_epochs):
+        order = torch.from_numpy(rng.permutation(size))
+        for start in range(0, size, minibatch):
+            part = {k: v[order[start : start + minibatch]] for k, v in tensors.items()}
+            loss, metrics = ppo_loss(net, part, clip, settings)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), settings.max_grad_norm)
+            optimizer.step()
+            for key, value in metrics.items():
+                sums[key] = sums.get(key, 0.0) + value
+    return {key: value / (settings.n_epochs * settings.n_minibatches) for key, value in sums.items()}
+
+
+def policy_step(net: Any, frames: np.ndarray, generator: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Actions sampled from pi(.|frames), their log-probabilities and the state values."""
+    torch = _torch()
+    with torch.no_grad():
+        logits, value = net(torch.from_numpy(frames))
+        log_probs = torch.log_softmax(logits, dim=1)
+        actions = torch.multinomial(log_probs.exp(), 1, generator=generator)[:, 0]
+        logp = log_probs.gather(1, actions[:, None])[:, 0]
+    return actions.numpy(), logp.numpy(), value.numpy()
 
 
 def generalized_advantages(
@@ -115,70 +214,13 @@ def generalized_advantages(
     return advantages
 
 
-def ppo_loss(params: dict, shape: CNNShape, batch: dict, clip: jax.Array, settings: PPOSettings):
-    """L = -E[min(r A, clip(r, 1-eps, 1+eps) A)] + c_v E[(V - R)^2] - c_e E[H(pi)], r = pi / pi_old."""
-    logits, value = ActorCritic(shape).apply({"params": params}, batch["frames"])
-    log_probs = jax.nn.log_softmax(logits)
-    logp = jnp.take_along_axis(log_probs, batch["actions"][:, None], axis=1)[:, 0]
-    log_ratio = logp - batch["logp"]
-    ratio = jnp.exp(log_ratio)
-    advantages = batch["advantages"]
-    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    policy_loss = jnp.maximum(-advantages * ratio, -advantages * jnp.clip(ratio, 1 - clip, 1 + clip)).mean()
-    value_loss = jnp.mean((batch["returns"] - value) ** 2)
-    entropy = -(jnp.exp(log_probs) * log_probs).sum(axis=1).mean()
-    loss = policy_loss + settings.vf_coef * value_loss - settings.ent_coef * entropy
-    metrics = {
-        "policy_loss": policy_loss,
-        "value_loss": value_loss,
-        "entropy": entropy,
-        "approx_kl": jnp.mean((ratio - 1) - log_ratio),
-        "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > clip),
-    }
-    return loss, metrics
-
-
-def optimizer(settings: PPOSettings) -> optax.GradientTransformation:
-    """Gradient clipping and Adam's scaling; the annealed learning rate is applied in ``update``."""
-    return optax.chain(optax.clip_by_global_norm(settings.max_grad_norm), optax.scale_by_adam(eps=1e-5))
-
-
-def make_update(settings: PPOSettings) -> Callable:
-    """One jitted PPO update: ``n_epochs`` passes over the rollout in shuffled minibatches."""
-    shape, opt = settings.network, optimizer(settings)
-    batch_size = settings.n_envs * settings.n_steps
-    minibatch = batch_size // settings.n_minibatches
-    grad = jax.grad(ppo_loss, has_aux=True)
-
-    def minibatch_step(carry, indices):
-        params, opt_state, batch, lr, clip = carry
-        part = jax.tree.map(lambda x: x[indices], batch)
-        grads, metrics = grad(params, shape, part, clip, settings)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = optax.apply_updates(params, jax.tree.map(lambda u: -lr * u, updates))
-        return (params, opt_state, batch, lr, clip), metrics
-
-    @jax.jit
-    def update(params, opt_state, batch, key, lr, clip):
-        orders = jax.vmap(lambda k: jax.random.permutation(k, batch_size))(
-            jax.random.split(key, settings.n_epochs)
-        )
-        indices = orders.reshape(settings.n_epochs * settings.n_minibatches, minibatch)
-        (params, opt_state, *_), metrics = jax.lax.scan(
-            minibatch_step, (params, opt_state, batch, lr, clip), indices
-        )
-        return params, opt_state, jax.tree.map(jnp.mean, metrics)
-
-    return update
-
-
 # --------------------------------------------------------------------------- the training run
 
 
 @dataclass
 class _State:
-    params: dict
-    opt_state: optax.OptState
+    net: Any
+    optimizer: Any
     update: int = 0
     env_steps: int = 0
     wall_s: float = 0.0
@@ -198,19 +240,18 @@ def train_atari_ppo(
     """Train (or go on training) a PPO expert for ``task`` in ``out``; returns the last curve row.
 
     Stops after ``settings.total_steps`` or after ``budget_s`` seconds of this call, whichever is
-    first, saving a checkpoint either way. When the budget is spent it exports the expert to
-    ``export_to`` (``weights.npz`` and ``expert.json``) if given.
+    first, saving a checkpoint either way, and exports the expert to ``export_to`` if given.
     """
     require_ale()
+    torch = _torch()
     if task not in ATARI_TASKS:
         raise IcilError(f"unknown Atari task {task!r}; known: {', '.join(ATARI_TASKS)}")
+    torch.set_num_threads(os.cpu_count() or 1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = _settings_for(out, settings or PPOSettings())
     state = _resume(out, settings) or _fresh(settings)
     envs = _make_envs(task, settings)
-    update = make_update(settings)
-    sample = jax.jit(policy_step, static_argnums=1)
     obs, info = envs.reset(seed=settings.seed * 1_000_003 + state.update)
     frame_numbers = info["episode_frame_number"].copy()
     scores_now = np.zeros(settings.n_envs)
@@ -218,15 +259,15 @@ def train_atari_ppo(
     try:
         while state.update < settings.n_updates:
             tick, cpu = time.perf_counter(), time.process_time()
-            key = jax.random.fold_in(jax.random.key(settings.seed), state.update)
-            rollout_key, update_key = jax.random.split(key)
+            seeds = np.random.SeedSequence([settings.seed, state.update]).generate_state(2)
+            generator = torch.Generator().manual_seed(int(seeds[0]))
             batch, obs, frame_numbers = _rollout(
-                envs, obs, frame_numbers, scores_now, state, sample, settings, rollout_key
+                envs, obs, frame_numbers, scores_now, state, settings, generator
             )
             frac = 1.0 - state.update / settings.n_updates
             lr, clip = settings.learning_rate * frac, settings.clip_range * frac
-            state.params, state.opt_state, metrics = update(
-                state.params, state.opt_state, batch, update_key, jnp.float32(lr), jnp.float32(clip)
+            metrics = ppo_update(
+                state.net, state.optimizer, batch, lr, clip, settings, np.random.default_rng(seeds[1])
             )
             elapsed = time.perf_counter() - tick
             state.update += 1
@@ -249,17 +290,16 @@ def train_atari_ppo(
     return row
 
 
-def _rollout(envs, obs, frame_numbers, scores_now, state, sample, settings, key):
+def _rollout(envs, obs, frame_numbers, scores_now, state, settings, generator):
     """``n_steps`` steps of every game; the batch, the last frames and episode frame counters."""
     n, steps = settings.n_envs, settings.n_steps
     frames = np.zeros((steps, n, STACK, 84, 84), dtype=np.uint8)
-    actions = np.zeros((steps, n), dtype=np.int32)
+    actions = np.zeros((steps, n), dtype=np.int64)
     logps, values, rewards, dones = (np.zeros((steps, n), dtype=np.float32) for _ in range(4))
     for t in range(steps):
         frames[t] = obs
-        action, logp, value = sample(state.params, settings.network, obs, jax.random.fold_in(key, t))
-        actions[t], logps[t], values[t] = action, logp, value
-        obs, reward, terminated, truncated, info = envs.step(np.asarray(action))
+        actions[t], logps[t], values[t] = policy_step(state.net, obs, generator)
+        obs, reward, terminated, truncated, info = envs.step(actions[t])
         rewards[t], dones[t] = np.sign(reward), terminated | truncated
         scores_now += reward
         # a new game has started where the episode frame counter went back (game over or frame limit)
@@ -269,16 +309,16 @@ def _rollout(envs, obs, frame_numbers, scores_now, state, sample, settings, key)
             state.scores.append(float(scores_now[i]))
             state.games += 1
             scores_now[i] = 0.0
-    _, _, last_value = sample(state.params, settings.network, obs, key)
+    _, _, last_value = policy_step(state.net, obs, generator)
     advantages = generalized_advantages(
-        rewards, values, dones, np.asarray(last_value), settings.gamma, settings.gae_lambda
+        rewards, values, dones, last_value, settings.gamma, settings.gae_lambda
     )
     batch = {
         "frames": frames.reshape(steps * n, STACK, 84, 84),
         "actions": actions.reshape(-1),
         "logp": logps.reshape(-1),
-        "advantages": advantages.reshape(-1),
-        "returns": (advantages + values).reshape(-1),
+        "advantages": advantages.reshape(-1).astype(np.float32),
+        "returns": (advantages + values).reshape(-1).astype(np.float32),
     }
     return batch, obs, frame_numbers
 
@@ -338,8 +378,10 @@ def _append_curve(out: Path, row: dict) -> None:
 
 
 def _fresh(settings: PPOSettings) -> _State:
-    params = init_params(settings.network, jax.random.key(settings.seed))
-    return _State(params=params, opt_state=optimizer(settings).init(params))
+    torch = _torch()
+    torch.manual_seed(settings.seed)
+    net = actor_critic(settings.network)
+    return _State(net=net, optimizer=torch.optim.Adam(net.parameters(), lr=settings.learning_rate, eps=1e-5))
 
 
 def _settings_for(out: Path, settings: PPOSettings) -> PPOSettings:
@@ -367,6 +409,15 @@ def _read_progress(path: Path) -> dict:
         raise IcilError(f"{path}: not a PPO progress file ({error}); move it away to start afresh") from None
 
 
+def _read_progress(path: Path) -> dict:
+    try:
+        progress = json.loads(path.read_text(encoding="utf-8"))
+        progress["settings"]["network"] = CNNShape(**progress["settings"]["network"])
+        return progress
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise IcilError(f"{path}: not a PPO progress file ({error}); move it away to start afresh") from None
+
+
 def _resume(out: Path, settings: PPOSettings) -> _State | None:
     progress_path, checkpoint_path = out / PROGRESS_FILE, out / CHECKPOINT_FILE
     if not progress_path.exists():
@@ -374,29 +425,43 @@ def _resume(out: Path, settings: PPOSettings) -> _State | None:
     if not checkpoint_path.exists():
         raise IcilError(f"{out}: {PROGRESS_FILE} without {CHECKPOINT_FILE}; move both away to start afresh")
     progress = _read_progress(progress_path)
-    template = _fresh(settings)
+    state = _fresh(settings)
+    torch = _torch()
     try:
-        restored = serialization.from_bytes(
-            {"params": template.params, "opt_state": template.opt_state}, checkpoint_path.read_bytes()
+        with np.load(checkpoint_path, allow_pickle=False) as stored:
+            arrays = {key: stored[key] for key in stored.files}
+        state.net.load_state_dict(
+            {k[4:]: torch.from_numpy(v) for k, v in arrays.items() if k.startswith("net/")}
         )
-    except (ValueError, KeyError, TypeError) as error:
-        raise IcilError(f"{checkpoint_path}: cannot restore the checkpoint ({error})") from None
-    return _State(
-        params=restored["params"],
-        opt_state=restored["opt_state"],
-        update=int(progress["update"]),
-        env_steps=int(progress["env_steps"]),
-        wall_s=float(progress["wall_s"]),
-        scores=deque(progress["recent_scores"], maxlen=100),
-        games=int(progress["games"]),
-    )
+        adam = state.optimizer.state_dict()
+        adam["state"] = {
+            i: {
+                name: torch.from_numpy(arrays[f"adam/{i}/{name}"])
+                for name in ("step", "exp_avg", "exp_avg_sq")
+            }
+            for i in range(len(list(state.net.parameters())))
+            if f"adam/{i}/step" in arrays
+        }
+        state.optimizer.load_state_dict(adam)
+    except (OSError, ValueError, KeyError, RuntimeError) as error:
+        raise IcilError(
+            f"{checkpoint_path}: cannot restore the checkpoint ({str(error).splitlines()[0]})"
+        ) from None
+    state.update, state.env_steps = int(progress["update"]), int(progress["env_steps"])
+    state.wall_s, state.games = float(progress["wall_s"]), int(progress["games"])
+    state.scores = deque(progress["recent_scores"], maxlen=100)
+    return state
 
 
 def _save(out: Path, state: _State, settings: PPOSettings) -> None:
     """Checkpoint first, then the progress that points at it (both atomic)."""
-    atomic_write(
-        out / CHECKPOINT_FILE, serialization.to_bytes({"params": state.params, "opt_state": state.opt_state})
-    )
+    arrays = {f"net/{k}": v.detach().numpy() for k, v in state.net.state_dict().items()}
+    for i, moments in state.optimizer.state_dict()["state"].items():
+        for name in ("step", "exp_avg", "exp_avg_sq"):
+            arrays[f"adam/{i}/{name}"] = np.asarray(moments[name])
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write(out / CHECKPOINT_FILE, buffer.getvalue())
     progress = {
         "update": state.update,
         "env_steps": state.env_steps,
@@ -408,13 +473,38 @@ def _save(out: Path, state: _State, settings: PPOSettings) -> None:
     atomic_write(out / PROGRESS_FILE, (json.dumps(progress, indent=2) + "\n").encode())
 
 
+def jax_params(net: Any) -> dict:
+    """The torch network's weights as ``icil.experts.atari.ActorCritic``'s Flax parameters.
+
+    Convolutions go from (out, in, h, w) to (h, w, in, out), dense layers from (out, in) to
+    (in, out); the first dense layer's inputs are reordered from torch's (C, H, W) flattening to
+    Flax's (H, W, C).
+    """
+    weights = {k: v.detach().numpy().astype(np.float32) for k, v in net.state_dict().items()}
+    params: dict[str, dict[str, np.ndarray]] = {}
+    for i in range(3):
+        params[f"Conv_{i}"] = {
+            "kernel": weights[f"convs.{i}.weight"].transpose(2, 3, 1, 0),
+            "bias": weights[f"convs.{i}.bias"],
+        }
+    hidden = weights["hidden.weight"]
+    channels = hidden.shape[1] // 49
+    hidden = hidden.reshape(-1, channels, 7, 7).transpose(0, 2, 3, 1).reshape(len(hidden), -1)
+    params["Dense_0"] = {"kernel": hidden.T.copy(), "bias": weights["hidden.bias"]}
+    params["Dense_1"] = {"kernel": weights["policy.weight"].T.copy(), "bias": weights["policy.bias"]}
+    params["Dense_2"] = {"kernel": weights["value.weight"].T.copy(), "bias": weights["value.bias"]}
+    return params
+
+
 def export_expert(out: Path, task: str, directory: Path) -> Path:
     """Write the checkpoint in ``out`` as an expert (``weights.npz``, ``expert.json``) in ``directory``."""
     progress = _read_progress(out / PROGRESS_FILE)
     settings = PPOSettings(**progress["settings"])
     state = _resume(out, settings)
+    torch = _torch()
     metadata = {
         "algo": "ppo",
+        "trained_with": f"torch {torch.__version__}",
         "hyperparameters": {k: v for k, v in asdict(settings).items() if k != "network"},
         "env_steps": state.env_steps,
         "updates": state.update,
@@ -422,4 +512,4 @@ def export_expert(out: Path, task: str, directory: Path) -> Path:
         "training_score_mean100": float(np.mean(state.scores)) if state.scores else None,
         "training_games": state.games,
     }
-    return save_atari_expert(directory, task, settings.network, state.params, metadata)
+    return save_atari_expert(directory, task, settings.network, jax_params(state.net), metadata)
