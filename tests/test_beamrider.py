@@ -150,6 +150,7 @@ def test_ppo_trains_resumes_and_exports(tmp_path):
     assert [r["update"] for r in rows] == [1, 2, 3]
     curve = (run / CURVE_FILE).read_text().splitlines()
     assert len(curve) == 4 and curve[0].startswith("update,env_steps")
+    assert (run / "learning_curve.png").stat().st_size > 0
     assert rows[-1]["learning_rate"] == pytest.approx(TINY.learning_rate / 3)
     assert np.isfinite([rows[-1]["policy_loss"], rows[-1]["value_loss"]]).all()
 

@@ -122,3 +122,34 @@ def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
         loaded.act(demos.obs[:10].astype(np.float32))
     with pytest.raises(IcilError, match="does not run on frame stacks"):
         build_method("rcal", spec, {})
+
+
+def test_collect_and_train_on_frames_from_the_command_line(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from icil import cli
+    from icil.experts import atari
+    from icil.experts.atari import CNNShape, init_params, save_atari_expert
+
+    shape = CNNShape(filters=(4, 8, 8), hidden=16)
+    save_atari_expert(
+        tmp_path / "experts" / "beamrider", "beamrider", shape, init_params(shape, jax.random.key(0)), {}
+    )
+    monkeypatch.setattr(atari, "WEIGHTS_ROOT", tmp_path / "experts")
+    runner = CliRunner()
+    data = tmp_path / "demos"
+    result = runner.invoke(cli.app, ["collect", "--suite", "beamrider", "--n-traj", "1", "--out", str(data)])
+    assert result.exit_code == 0, result.output
+    loaded = load_frame_dataset(data)
+    assert (
+        loaded.transitions.env_names == ("train0", "train1")
+        and loaded.manifest["suite"]["name"] == "beamrider"
+    )
+    assert loaded.transitions.terminated.sum() == 2  # one whole game per camera, to game over
+    policy = tmp_path / "bc"
+    args = ["train", "--method", "bc", "--data", str(data), "--steps", "20", "--out", str(policy)]
+    result = runner.invoke(cli.app, args)
+    assert result.exit_code == 0, result.output
+    assert Policy.load(policy).method.spec.obs_shape == (4, 84, 84)
+    result = runner.invoke(cli.app, ["evaluate", "--policy", str(policy), "--data", str(data)])
+    assert isinstance(result.exception, IcilError) and "a dataset of frame stacks" in str(result.exception)

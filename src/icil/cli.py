@@ -31,6 +31,7 @@ METHOD_NAMES = "bc, bc-irm, rcal, rcal-irm, edm, edm-irm, valuedice, valuedice-i
 """``icil.algorithms.METHODS``."""
 CONTROL_SUITES = "cartpole, acrobot or lunarlander"
 ATARI_EXPERTS = ("beamrider",)
+PIXEL_SUITES = ("beamrider",)
 EXPERT_TASKS = "cartpole, acrobot, lunarlander or beamrider"
 """``icil.suites.TASKS``; lunarlander needs the box2d extra."""
 GRID_SUITES = "cartpole, acrobot, lunarlander, icu-hospitals"
@@ -215,10 +216,38 @@ def experts_evaluate(
 # --------------------------------------------------------------------------- collect
 
 
+def _collect_pixels(suite: str, n_traj: int, seed: int, out: Path) -> None:
+    """Expert games through the suite's turned training cameras, frames stored once."""
+    import importlib.metadata
+
+    from icil.collect import package_versions
+    from icil.collect_frames import collect_frame_demonstrations
+    from icil.experts.atari import load_atari_expert
+    from icil.frame_data import save_frame_dataset
+    from icil.pixel_suite import PixelSuite
+
+    chosen = PixelSuite(suite)
+    expert = load_atari_expert(suite)
+    with console.status(f"recording {n_traj} expert games per training camera of {suite}"):
+        demos = collect_frame_demonstrations(
+            expert.act, expert.settings, chosen.train_cameras, n_traj, seed, chosen.n_actions
+        )
+    manifest = {
+        "suite": chosen.to_json(),
+        "seed": seed,
+        "n_traj": n_traj,
+        "expert": {k: expert.metadata.get(k) for k in ("algo", "env_steps", "training_score_mean100")},
+        "versions": {**package_versions(), "ale-py": importlib.metadata.version("ale-py")},
+    }
+    path = save_frame_dataset(out, demos, manifest)
+    counts = ", ".join(f"{n}: {c}" for n, c in zip(demos.env_names, demos.env_counts(), strict=True))
+    console.print(f"{len(demos)} transitions ({counts}), {len(demos.frames) - 1} frames, written to {path}")
+
+
 @app.command()
 def collect(
     out: Annotated[Path, typer.Option(help="new dataset directory")],
-    suite: Annotated[str | None, typer.Option(help=CONTROL_SUITES)] = None,
+    suite: Annotated[str | None, typer.Option(help=f"{CONTROL_SUITES}, or beamrider (pixels)")] = None,
     n_traj: Annotated[int | None, typer.Option(help="trajectories from each training environment")] = None,
     seed: int = 0,
     n_spurious: Annotated[int, typer.Option(help="number of spurious variables k")] = 3,
@@ -295,6 +324,9 @@ def collect(
         raise IcilError("give --suite and --n-traj (or --from-table FILE for your own data)")
     check_at_least(n_traj, "--n-traj")
     check_new_directory(out)
+    if suite in PIXEL_SUITES:
+        _collect_pixels(suite, n_traj, seed, out)
+        return
     chosen = get_suite(suite, n_spurious=n_spurious, include_id=env_id, stride=stride, protocol=protocol)
     with console.status(f"collecting {n_traj} trajectories per training environment of {suite}"):
         path = collect_to_dir(chosen, n_traj, seed, out)
@@ -392,8 +424,8 @@ def train(
     curves (history.csv: one row per chunk of updates and run)."""
     from icil.algorithms import build_method, get_method
     from icil.algorithms.base import DataSpec
-    from icil.data import load_dataset
     from icil.experiments.curves import CurveRecorder, split_for_training, write_history
+    from icil.frame_data import load_any_dataset
     from icil.io import check_output_directory
     from icil.policy import CONFIG_FILE, from_fit
     from icil.progress import fit_with_progress
@@ -408,7 +440,7 @@ def train(
     if steps is not None:
         overrides["steps"] = steps
     get_method(method).Config.from_dict(overrides)  # a bad method or config fails before loading data
-    dataset = load_dataset(data)
+    dataset = load_any_dataset(data)
     transitions, split = split_for_training(dataset.transitions, holdout)
     learner = build_method(method, DataSpec.of(transitions), overrides)
     with CurveRecorder(learner, run_seeds, split, tensorboard) as recorder:

@@ -300,6 +300,11 @@ def load_dataset(path: Path, *, allow_empty_envs: bool = False) -> Dataset:
     path = Path(path)
     manifest_path = path / MANIFEST
     manifest = read_json_object(manifest_path, f"is {path} a dataset made by 'icil collect'?")
+    if manifest.get("observation") == "frames":
+        raise IcilError(
+            f"{path}: a dataset of frame stacks (pixels); this takes vector observations "
+            "(icil.frame_data.load_frame_dataset reads it)"
+        )
     fields = _ManifestFields.parse(manifest, manifest_path)
     parts = []
     for index, name in enumerate(fields.env_names):

@@ -372,3 +372,11 @@ def load_frame_dataset(path: Path) -> Dataset:
             )
         parts.append(part)
     return Dataset(transitions=FrameTransitions.concatenate(parts), manifest=manifest, path=path)
+
+
+def load_any_dataset(path: Path) -> Dataset:
+    """A dataset directory of either kind: frame stacks (this module) or vectors (``icil.data``)."""
+    from icil.data import load_dataset
+
+    manifest = read_json_object(Path(path) / MANIFEST, f"is {path} a dataset made by 'icil collect'?")
+    return load_frame_dataset(path) if manifest.get("observation") == OBSERVATION_KIND else load_dataset(path)

@@ -285,6 +285,7 @@ def train_atari_ppo(
     finally:
         envs.close()
         _save(out, state, settings)
+        plot_learning_curve(out)
     if export_to is not None:
         export_expert(out, task, export_to)
     return row
@@ -513,3 +514,28 @@ def export_expert(out: Path, task: str, directory: Path) -> Path:
         "training_games": state.games,
     }
     return save_atari_expert(directory, task, settings.network, jax_params(state.net), metadata)
+
+
+def plot_learning_curve(out: Path) -> Path | None:
+    """``learning_curve.png`` beside the CSV: the mean score of the last 100 games against steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    path = out / CURVE_FILE
+    if not path.exists():
+        return None
+    curve = pd.read_csv(path).dropna(subset=["score_mean100"])
+    figure, axis = plt.subplots(figsize=(6, 3.5))
+    axis.plot(curve["env_steps"] / 1e6, curve["score_mean100"], color="tab:blue")
+    axis.set_xlabel("agent steps (millions; 4 frames each)")
+    axis.set_ylabel("game score, mean of last 100 games")
+    axis.set_title(f"PPO expert: {len(curve)} updates")
+    axis.grid(alpha=0.3)
+    figure.tight_layout()
+    target = out / "learning_curve.png"
+    figure.savefig(target, dpi=120)
+    plt.close(figure)
+    return target
