@@ -121,7 +121,13 @@ def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
     with pytest.raises(IcilError, match="uint8 frame stacks"):
         loaded.act(demos.obs[:10].astype(np.float32))
     with pytest.raises(IcilError, match="does not run on frame stacks"):
-        build_method("rcal", spec, {})
+        build_method("edm", spec, {})
+
+
+def test_rcal_on_frames_takes_a_few_updates(demos):
+    rcal = build_method("rcal-irm", DataSpec.of(demos), {"steps": 10, "batch_size": 16})
+    result = fit(rcal, [demos], seeds=[0], chunk_steps=10)
+    assert np.isfinite(result.history[-1]["loss"]).all()
 
 
 def test_collect_and_train_on_frames_from_the_command_line(tmp_path, monkeypatch):

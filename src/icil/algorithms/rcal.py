@@ -109,6 +109,7 @@ def rcal_env_risks(
 class RCAL(SingleLossPolicy):
     name = "rcal"
     Config = RCALConfig
+    runs_on_frames = True  # Q is the policy network: appendix E's CNN on frames
 
     def q_values(self, params: Params, batch: Batch) -> tuple[jax.Array, jax.Array]:
         """Q(x, .) and Q(x', .) from one forward pass of the same network."""
