@@ -7,6 +7,7 @@ import json
 
 import jax
 import numpy as np
+import pandas as pd
 import pytest
 
 pytest.importorskip("ale_py")
@@ -159,3 +160,8 @@ def test_collect_and_train_on_frames_from_the_command_line(tmp_path, monkeypatch
     assert Policy.load(policy).method.spec.obs_shape == (4, 84, 84)
     result = runner.invoke(cli.app, ["evaluate", "--policy", str(policy), "--data", str(data)])
     assert isinstance(result.exception, IcilError) and "a dataset of frame stacks" in str(result.exception)
+    result = runner.invoke(cli.app, ["evaluate", "--policy", str(policy), "--episodes", "1"])
+    assert result.exit_code == 0, result.output
+    rows = pd.read_csv(policy / "evaluation.csv")
+    assert rows["env"].tolist() == ["train0", "test"] and rows["camera_degrees"].tolist() == [10.0, 0.0]
+    assert rows["action_match"].between(0, 1).all() and rows["normalized_return"].isna().all()

@@ -494,6 +494,9 @@ def evaluate(
     if data is not None:
         _evaluate_matching(loaded, data, target)
         return
+    if loaded.method.spec.is_frames:
+        _evaluate_frames(loaded, suite, env_names, episodes, target)
+        return
     stored = loaded.info.get("suite")
     if stored:
         chosen = suite_from_json(stored)
@@ -508,6 +511,23 @@ def evaluate(
         chosen.env(name, seed=0)  # an unknown environment fails before any rollout
     with console.status(f"evaluating {loaded.n_runs} run(s) x {episodes} episodes"):
         rows = evaluate_policy(loaded, chosen, envs=env_names, episodes=episodes)
+    write_csv(rows, target)
+    formats = {"return": "{:.1f}", "normalized_return": "{:.3f}", "action_match": "{:.3f}"}
+    print_rows(rows, f"{loaded.method.name} on {chosen.name}", formats)
+    console.print(f"written to {target}")
+
+
+def _evaluate_frames(loaded, suite: str | None, env_names: list[str], episodes: int, target: Path) -> None:
+    from icil.evaluate_frames import evaluate_frame_policy
+    from icil.io import write_csv
+    from icil.pixel_suite import PixelSuite
+
+    name = (loaded.info.get("suite") or {}).get("name", suite)
+    if name is None or (suite is not None and suite != name):
+        raise IcilError(f"{loaded.source} was trained on suite {name}; pass --suite {name} or leave it out")
+    chosen = PixelSuite(name)
+    with console.status(f"evaluating {loaded.n_runs} run(s) x {episodes} games per camera"):
+        rows = evaluate_frame_policy(loaded, chosen, envs=env_names, episodes=episodes)
     write_csv(rows, target)
     formats = {"return": "{:.1f}", "normalized_return": "{:.3f}", "action_match": "{:.3f}"}
     print_rows(rows, f"{loaded.method.name} on {chosen.name}", formats)
