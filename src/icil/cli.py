@@ -481,7 +481,7 @@ def evaluate(
 ) -> None:
     """Roll out a trained policy in suite environments (or match a dataset's actions); prints a table and writes a CSV."""
     from icil.evaluate import evaluate_policy
-    from icil.io import check_output_file, write_csv
+    from icil.io import check_output_file
     from icil.policy import Policy
     from icil.suites import get_suite, suite_from_json
 
@@ -511,15 +511,20 @@ def evaluate(
         chosen.env(name, seed=0)  # an unknown environment fails before any rollout
     with console.status(f"evaluating {loaded.n_runs} run(s) x {episodes} episodes"):
         rows = evaluate_policy(loaded, chosen, envs=env_names, episodes=episodes)
+    _show_returns(rows, f"{loaded.method.name} on {chosen.name}", target)
+
+
+def _show_returns(rows, title: str, target: Path) -> None:
+    """Write evaluation rows to ``target`` and print their returns and action match."""
+    from icil.io import write_csv
+
     write_csv(rows, target)
-    formats = {"return": "{:.1f}", "normalized_return": "{:.3f}", "action_match": "{:.3f}"}
-    print_rows(rows, f"{loaded.method.name} on {chosen.name}", formats)
+    print_rows(rows, title, {"return": "{:.1f}", "normalized_return": "{:.3f}", "action_match": "{:.3f}"})
     console.print(f"written to {target}")
 
 
 def _evaluate_frames(loaded, suite: str | None, env_names: list[str], episodes: int, target: Path) -> None:
     from icil.evaluate_frames import evaluate_frame_policy
-    from icil.io import write_csv
     from icil.pixel_suite import PixelSuite
 
     name = (loaded.info.get("suite") or {}).get("name", suite)
@@ -528,10 +533,7 @@ def _evaluate_frames(loaded, suite: str | None, env_names: list[str], episodes: 
     chosen = PixelSuite(name)
     with console.status(f"evaluating {loaded.n_runs} run(s) x {episodes} games per camera"):
         rows = evaluate_frame_policy(loaded, chosen, envs=env_names, episodes=episodes)
-    write_csv(rows, target)
-    formats = {"return": "{:.1f}", "normalized_return": "{:.3f}", "action_match": "{:.3f}"}
-    print_rows(rows, f"{loaded.method.name} on {chosen.name}", formats)
-    console.print(f"written to {target}")
+    _show_returns(rows, f"{loaded.method.name} on {chosen.name}", target)
 
 
 def print_rows(rows, title: str, formats: dict[str, str]) -> None:

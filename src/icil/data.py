@@ -20,7 +20,7 @@ import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, Self
 
 import numpy as np
 
@@ -49,8 +49,34 @@ _OPTIONAL_FIELDS: dict[str, tuple[type, int]] = {
 }
 
 
+class EnvRows:
+    """What every kind of transitions says about its environments (``env_ids`` into ``env_names``);
+    ``for_env`` needs the class's ``select``."""
+
+    @property
+    def n_envs(self) -> int:
+        return len(self.env_names)
+
+    def env_counts(self) -> np.ndarray:
+        """Number of transitions of each environment, in ``env_names`` order."""
+        return np.bincount(self.env_ids, minlength=self.n_envs)
+
+    def require_every_env(self) -> None:
+        """Refuse transitions where an environment of ``env_names`` has no rows."""
+        empty = [name for name, count in zip(self.env_names, self.env_counts(), strict=True) if count == 0]
+        if empty:
+            raise IcilError(
+                f"{self.source}: environment(s) {', '.join(map(repr, empty))} have no rows; "
+                "every training environment needs demonstrations"
+            )
+
+    def for_env(self, env: int | str) -> Self:
+        index = self.env_names.index(env) if isinstance(env, str) else env
+        return self.select(self.env_ids == index)
+
+
 @dataclass(frozen=True)
-class Transitions:
+class Transitions(EnvRows):
     """Expert transitions ``(x_t, a_t, x_{t+stride})`` pooled over environments.
 
     ``env_ids[i]`` indexes ``env_names``; ``episode_ids`` are unique within an environment;
@@ -163,23 +189,6 @@ class Transitions:
         return self.obs.shape[1]
 
     @property
-    def n_envs(self) -> int:
-        return len(self.env_names)
-
-    def env_counts(self) -> np.ndarray:
-        """Number of transitions of each environment, in ``env_names`` order."""
-        return np.bincount(self.env_ids, minlength=self.n_envs)
-
-    def require_every_env(self) -> None:
-        """Refuse transitions where an environment of ``env_names`` has no rows."""
-        empty = [name for name, count in zip(self.env_names, self.env_counts(), strict=True) if count == 0]
-        if empty:
-            raise IcilError(
-                f"{self.source}: environment(s) {', '.join(map(repr, empty))} have no rows; "
-                "every training environment needs demonstrations"
-            )
-
-    @property
     def optional_fields(self) -> tuple[str, ...]:
         """The optional fields (``rewards``, ``truncated``) these transitions hold."""
         return tuple(name for name in _OPTIONAL_FIELDS if getattr(self, name) is not None)
@@ -196,10 +205,6 @@ class Transitions:
             n_actions=self.n_actions,
             source=self.source,
         )
-
-    def for_env(self, env: int | str) -> Transitions:
-        index = self.env_names.index(env) if isinstance(env, str) else env
-        return self.select(self.env_ids == index)
 
     @staticmethod
     def concatenate(parts: Sequence[Transitions]) -> Transitions:

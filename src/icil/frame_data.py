@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from icil.data import MANIFEST, SCHEMA_VERSION, Dataset, _rows, read_json_object, read_npz
+from icil.data import MANIFEST, SCHEMA_VERSION, Dataset, EnvRows, _rows, read_json_object, read_npz
 from icil.errors import IcilError
 from icil.io import staging_directory
 
@@ -43,7 +43,7 @@ _OPTIONAL_ROW_FIELDS: dict[str, tuple[type, int]] = {"rewards": (np.float32, 1),
 
 
 @dataclass(frozen=True)
-class FrameTransitions:
+class FrameTransitions(EnvRows):
     """Expert transitions on frame stacks, pooled over environments (see the module docstring).
 
     The same fields and meaning as ``icil.data.Transitions`` except ``obs`` and ``next_obs``,
@@ -159,10 +159,6 @@ class FrameTransitions:
         return STACK * FRAME_SHAPE[0] * FRAME_SHAPE[1]
 
     @property
-    def n_envs(self) -> int:
-        return len(self.env_names)
-
-    @property
     def obs(self) -> np.ndarray:
         """Every observation's stack ``(n, 4, 84, 84)`` (a copy: for small subsets)."""
         return self.frames[self.obs_frames]
@@ -170,17 +166,6 @@ class FrameTransitions:
     @property
     def next_obs(self) -> np.ndarray:
         return self.frames[self.next_frames]
-
-    def env_counts(self) -> np.ndarray:
-        return np.bincount(self.env_ids, minlength=self.n_envs)
-
-    def require_every_env(self) -> None:
-        empty = [name for name, count in zip(self.env_names, self.env_counts(), strict=True) if count == 0]
-        if empty:
-            raise IcilError(
-                f"{self.source}: environment(s) {', '.join(map(repr, empty))} have no rows; "
-                "every training environment needs demonstrations"
-            )
 
     @property
     def optional_fields(self) -> tuple[str, ...]:
@@ -198,10 +183,6 @@ class FrameTransitions:
             n_actions=self.n_actions,
             source=self.source,
         )
-
-    def for_env(self, env: int | str) -> FrameTransitions:
-        index = self.env_names.index(env) if isinstance(env, str) else env
-        return self.select(self.env_ids == index)
 
     @staticmethod
     def concatenate(parts: Sequence[FrameTransitions]) -> FrameTransitions:

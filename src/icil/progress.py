@@ -26,6 +26,17 @@ CHUNK_STEPS = 500
 LOG_EVERY_S = 30.0  # without a terminal: a line per phase at most this often, and at its end
 
 
+def _bar_columns(text_field: str) -> tuple:
+    """Description, bar, done/total, time left and a text field of the task."""
+    return (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        TextColumn(f"{{task.fields[{text_field}]}}"),
+    )
+
+
 def _metrics_text(metrics: dict[str, float]) -> str:
     return " ".join(f"{k}={v:.3g}" for k, v in list(metrics.items())[:4])
 
@@ -42,11 +53,7 @@ def fit_with_progress(
     (``on_state`` and ``on_history`` are passed on to ``fit``)."""
     console = console or Console()
     with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[metrics]}"),
+        *_bar_columns("metrics"),
         console=console,
         transient=True,
         disable=not console.is_terminal,
@@ -128,11 +135,7 @@ def progress_bar(
     ``advance(done, text)``, which sets the units done so far and a status text."""
     console = console or Console()
     with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[status]}"),
+        *_bar_columns("status"),
         console=console,
         disable=not console.is_terminal,
     ) as progress:

@@ -410,15 +410,6 @@ def _read_progress(path: Path) -> dict:
         raise IcilError(f"{path}: not a PPO progress file ({error}); move it away to start afresh") from None
 
 
-def _read_progress(path: Path) -> dict:
-    try:
-        progress = json.loads(path.read_text(encoding="utf-8"))
-        progress["settings"]["network"] = CNNShape(**progress["settings"]["network"])
-        return progress
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
-        raise IcilError(f"{path}: not a PPO progress file ({error}); move it away to start afresh") from None
-
-
 def _resume(out: Path, settings: PPOSettings) -> _State | None:
     progress_path, checkpoint_path = out / PROGRESS_FILE, out / CHECKPOINT_FILE
     if not progress_path.exists():
