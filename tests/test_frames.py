@@ -122,7 +122,7 @@ def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
     with pytest.raises(IcilError, match="uint8 frame stacks"):
         loaded.act(demos.obs[:10].astype(np.float32))
     with pytest.raises(IcilError, match="does not run on frame stacks"):
-        build_method("edm", spec, {})
+        build_method("valuedice", spec, {})
 
 
 def test_rcal_on_frames_takes_a_few_updates(demos):
@@ -165,3 +165,17 @@ def test_collect_and_train_on_frames_from_the_command_line(tmp_path, monkeypatch
     rows = pd.read_csv(policy / "evaluation.csv")
     assert rows["env"].tolist() == ["train0", "test"] and rows["camera_degrees"].tolist() == [10.0, 0.0]
     assert rows["action_match"].between(0, 1).all() and rows["normalized_return"].isna().all()
+
+
+def test_edm_on_frames_samples_in_pixel_space(demos):
+    spec = DataSpec.of(demos)
+    with pytest.raises(
+        IcilError, match=r"10000 frame stacks takes 1\.1 GB per run; set sgld_buffer_size to at most 4755"
+    ):
+        build_method("edm", spec, {})
+    edm = build_method("edm", spec, {"steps": 3, "batch_size": 8, "sgld_buffer_size": 32, "sgld_steps": 2})
+    result = fit(edm, [demos], seeds=[0], chunk_steps=3)
+    buffer = np.asarray(result.state.buffer[0])
+    assert buffer.shape == (32, 4, 84, 84) and np.isfinite(buffer).all()
+    assert buffer.min() > -0.1 and buffer.max() < 1.1  # chains start in U(0, 1), the scaled pixels' range
+    assert np.isfinite(result.history[-1]["loss"]).all()

@@ -185,6 +185,8 @@ class Method(abc.ABC):
     each with transitions (a missing one would be filled from another's rows)."""
     runs_on_frames: ClassVar[bool] = False
     """Set by methods whose networks take frame stacks (appendix E's CNN) as well as vectors."""
+    frame_block: ClassVar[int] = 10
+    """Updates per compiled, fully unrolled block on frame data (see ``_chunk_program``)."""
 
     def __init__(self, config: MethodConfig, spec: DataSpec) -> None:
         if not isinstance(config, self.Config):
@@ -518,20 +520,15 @@ _PROGRAMS: OrderedDict[tuple, Callable] = OrderedDict()
 _MAX_PROGRAMS = 64  # a sweep compiles a few programs per cell; the least recently used are dropped
 
 
-FRAME_BLOCK = 10
-"""Updates per compiled block on frame data. XLA's CPU backend runs convolutions inside a loop
-(``lax.scan``) about 16x slower than outside one (BC's CNN, 2 runs of 32 frame stacks: 2.4 s per
-update in a scan, 0.16 s unrolled), so on frames a chunk is a Python loop over fully unrolled
-blocks of this many updates."""
-
-
 def _chunk_program(method: Method, phase: Phase, length: int) -> Callable:
     """``length`` updates of every run: one ``jit(vmap(scan))`` on vectors, unrolled blocks on frames."""
     if not method.spec.is_frames:
         return _scan_program(method, phase, length, unroll=False)
-    blocks = [FRAME_BLOCK] * (length // FRAME_BLOCK) + (
-        [length % FRAME_BLOCK] if length % FRAME_BLOCK else []
-    )
+    # XLA's CPU backend runs convolutions inside a loop (lax.scan) about 16x slower than outside one
+    # (BC's CNN, 2 runs of 32 frame stacks: 2.4 s per update in a scan, 0.16 s unrolled), so on
+    # frames a chunk is a Python loop over fully unrolled blocks of ``method.frame_block`` updates.
+    block = method.frame_block
+    blocks = [block] * (length // block) + ([length % block] if length % block else [])
 
     def run(state: State, key: jax.Array, data: RunData, first_step: jax.Array):
         done, total = 0, None

@@ -26,6 +26,7 @@ P_e = (d CE_e / dw)^2 (``irm_penalty="ce"``), added to 1/E sum_e (CE_e + L_rho,e
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -34,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from icil.algorithms import irm
-from icil.algorithms.base import Batch, MethodConfig, Metrics, Params
+from icil.algorithms.base import Batch, DataSpec, MethodConfig, Metrics, Params
 from icil.algorithms.energy import draw_chain_starts, init_replay_buffer, langevin_chain
 from icil.algorithms.train_state import ImitationRisk, NetworkPolicy, ScaledRisk, TrainState, optimizer_step
 from icil.errors import IcilError
@@ -83,14 +84,17 @@ def sgld_negatives(
     key: jax.Array,
     batch_size: int,
     config: EDMConfig,
+    start_range: tuple[float, float] = (-1.0, 1.0),
+    unroll: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """Persistent SGLD: x <- x + alpha grad_x LSE f(x) + sigma eps from buffer starts.
 
     Returns the detached samples x_q ``(batch_size, d)`` and the buffer with them written back.
-    ``langevin_chain`` descends an energy, so it is given E(x) = -LSE f(x).
+    ``langevin_chain`` descends an energy, so it is given E(x) = -LSE f(x). Fresh starts are
+    U(``start_range``); ``unroll`` unrolls the chain (for a CNN).
     """
     start_key, chain_key = jax.random.split(key)
-    starts, index = draw_chain_starts(buffer, start_key, batch_size, config.sgld_reinit)
+    starts, index = draw_chain_starts(buffer, start_key, batch_size, config.sgld_reinit, *start_range)
     samples = langevin_chain(
         lambda x: -log_density(logits_fn(x)),
         starts,
@@ -98,6 +102,7 @@ def sgld_negatives(
         config.sgld_steps,
         config.sgld_step_size,
         config.sgld_noise,
+        unroll=unroll,
     )
     return samples, buffer.at[index].set(samples)
 
@@ -134,20 +139,49 @@ def edm_env_risks(
     return ScaledRisk(ce + (energy_weight * rho + energy_weight * rho**2), ce)
 
 
+MAX_FRAME_BUFFER_BYTES = 512 * 2**20
+"""A frame stack is 113 KB as float32: the reference's 10,000 chains would take 1.1 GB per run."""
+
+
 class EDM(NetworkPolicy):
+    """On frames the chains live in the CNN's input space, pixels scaled to [0, 1], and fresh
+    chains start from U(0, 1) there (the data's range, as U(-1, 1) is for the reference's inputs)."""
+
     name = "edm"
     Config = EDMConfig
+    runs_on_frames = True
+    frame_block = 1  # an update unrolls its 20 SGLD steps already
+
+    def __init__(self, config: EDMConfig, spec: DataSpec) -> None:
+        super().__init__(config, spec)
+        size = config.sgld_buffer_size * math.prod(spec.input_shape) * 4
+        if spec.is_frames and size > MAX_FRAME_BUFFER_BYTES:
+            fits = MAX_FRAME_BUFFER_BYTES // (math.prod(spec.input_shape) * 4)
+            raise IcilError(
+                f"{self.name}: a replay buffer of {config.sgld_buffer_size} frame stacks takes "
+                f"{size / 2**30:.1f} GB per run; set sgld_buffer_size to at most {fits} (--set sgld_buffer_size=1000)"
+            )
+
+    @property
+    def start_range(self) -> tuple[float, float]:
+        return (0.0, 1.0) if self.spec.is_frames else (-1.0, 1.0)
+
+    def network_input(self, obs: jax.Array) -> jax.Array:
+        """Observations in the space the chains move in: frames as float pixels in [0, 1]."""
+        return obs.astype(jnp.float32) / 255.0 if self.spec.is_frames else obs
 
     def init(self, key: jax.Array) -> EDMState:
         params_key, buffer_key = jax.random.split(key)
-        buffer = init_replay_buffer(buffer_key, self.config.sgld_buffer_size, self.spec.obs_dim)
+        buffer = init_replay_buffer(
+            buffer_key, self.config.sgld_buffer_size, self.spec.input_shape, *self.start_range
+        )
         return EDMState(self.init_policy(params_key), buffer)
 
     def loss(
         self, params: Params, batch: Batch, samples: jax.Array, step: jax.Array
     ) -> tuple[jax.Array, Metrics]:
         """L_pi + L_rho + L_rho^2 on the data and the SGLD negatives, or (EDM-IRM) its IRM-v1 objective."""
-        both = self.policy_network.apply(params, jnp.concatenate([batch.obs, samples]))
+        both = self.policy_network.apply(params, jnp.concatenate([self.network_input(batch.obs), samples]))
         logits, logits_samples = both[: len(batch.obs)], both[len(batch.obs) :]
         weight = self.config.energy_weight
         risk = ImitationRisk(
@@ -166,6 +200,8 @@ class EDM(NetworkPolicy):
             key,
             len(batch.obs),
             self.config,
+            self.start_range,
+            unroll=self.spec.is_frames,
         )
         policy, loss, metrics = optimizer_step(self.optimizer, state.policy, self.loss, batch, samples, step)
         return EDMState(policy, buffer), {"loss": loss, **metrics}

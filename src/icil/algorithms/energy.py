@@ -38,8 +38,13 @@ def langevin_chain(
     step_size: float,
     noise_scale: float,
     ascent: bool = False,
+    unroll: bool = False,
 ) -> jax.Array:
-    """Run ``steps`` Langevin steps from ``x0`` on ``energy``; no gradient flows back to ``x0``."""
+    """Run ``steps`` Langevin steps from ``x0`` on ``energy``; no gradient flows back to ``x0``.
+
+    ``unroll`` unrolls the steps: XLA's CPU backend runs convolutions (a CNN's energy on frames)
+    about 16x slower inside a loop.
+    """
     grad_energy = jax.grad(lambda x: energy(x).sum())
     direction = 1.0 if ascent else -1.0
     x0 = jax.lax.stop_gradient(x0)
@@ -49,14 +54,14 @@ def langevin_chain(
         def step(x, noise):
             return x + direction * step_size * grad_energy(x) + noise_scale * noise, None
 
-        x, _ = jax.lax.scan(step, x0, jax.random.normal(key, (steps, *x0.shape), x0.dtype))
+        x, _ = jax.lax.scan(step, x0, jax.random.normal(key, (steps, *x0.shape), x0.dtype), unroll=unroll)
     else:
 
         def step(x, step_key):
             noise = jax.random.normal(step_key, x.shape, x.dtype)
             return x + direction * step_size * grad_energy(x) + noise_scale * noise, None
 
-        x, _ = jax.lax.scan(step, x0, jax.random.split(key, steps))
+        x, _ = jax.lax.scan(step, x0, jax.random.split(key, steps), unroll=unroll)
     return jax.lax.stop_gradient(x)
 
 
@@ -64,22 +69,30 @@ _PREDRAWN_NOISE_LIMIT = 1 << 22
 """Chains with at most this many noise values in all are given their noise in one draw (16 MB)."""
 
 
-def init_replay_buffer(key: jax.Array, size: int, dim: int) -> jax.Array:
-    """A persistent chain buffer of ``size`` points drawn from U(-1, 1)^dim."""
-    return jax.random.uniform(key, (size, dim), minval=-1.0, maxval=1.0)
+def init_replay_buffer(
+    key: jax.Array, size: int, shape: int | tuple[int, ...], low: float = -1.0, high: float = 1.0
+) -> jax.Array:
+    """A persistent chain buffer of ``size`` points drawn from U(low, high) of ``shape`` each."""
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    return jax.random.uniform(key, (size, *shape), minval=low, maxval=high)
 
 
 def draw_chain_starts(
-    buffer: jax.Array, key: jax.Array, batch_size: int, reinit_prob: float = 0.05
+    buffer: jax.Array,
+    key: jax.Array,
+    batch_size: int,
+    reinit_prob: float = 0.05,
+    low: float = -1.0,
+    high: float = 1.0,
 ) -> tuple[jax.Array, jax.Array]:
-    """Chain starts: buffer points (with probability 1 - reinit_prob) or fresh U(-1, 1) noise.
+    """Chain starts: buffer points (with probability 1 - reinit_prob) or fresh U(low, high) noise.
 
     Returns the starts and the buffer indices they were drawn from, to write the chains back.
     """
     index_key, reinit_key, noise_key = jax.random.split(key, 3)
     index = jax.random.randint(index_key, (batch_size,), 0, buffer.shape[0])
-    fresh = jax.random.uniform(noise_key, (batch_size, buffer.shape[1]), minval=-1.0, maxval=1.0)
-    reinit = jax.random.uniform(reinit_key, (batch_size, 1)) < reinit_prob
+    fresh = jax.random.uniform(noise_key, (batch_size, *buffer.shape[1:]), minval=low, maxval=high)
+    reinit = jax.random.uniform(reinit_key, (batch_size,) + (1,) * (buffer.ndim - 1)) < reinit_prob
     return jnp.where(reinit, fresh, buffer[index]), index
 
 

@@ -33,9 +33,10 @@ class MLP(nn.Module):
 
 
 class FrameCNN(nn.Module):
-    """Appendix E's pixel network: frame stacks ``(n, 4, 84, 84)`` uint8 scaled to [0, 1], three
-    ReLU convolutions (32 8x8 stride 4, 64 4x4 stride 2, 64 3x3 stride 1), a dense ReLU layer of 64
-    and a linear output layer of ``out_size``."""
+    """Appendix E's pixel network: frame stacks ``(n, 4, 84, 84)`` uint8 scaled to [0, 1] (float
+    stacks are taken as already scaled: SGLD samples), three ReLU convolutions (32 8x8 stride 4,
+    64 4x4 stride 2, 64 3x3 stride 1), a dense ReLU layer of 64 and a linear output layer of
+    ``out_size``."""
 
     out_size: int
     filters: Sequence[int] = (32, 64, 64)
@@ -43,7 +44,8 @@ class FrameCNN(nn.Module):
 
     @nn.compact
     def __call__(self, frames: jax.Array) -> jax.Array:
-        x = jnp.transpose(frames.astype(jnp.float32) / 255.0, (0, 2, 3, 1))
+        x = frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames
+        x = jnp.transpose(x, (0, 2, 3, 1))
         for filters, kernel, stride in zip(self.filters, (8, 4, 3), (4, 2, 1), strict=True):
             x = nn.relu(nn.Conv(filters, (kernel, kernel), (stride, stride), padding="VALID")(x))
         x = nn.relu(nn.Dense(self.hidden)(x.reshape(x.shape[0], -1)))
