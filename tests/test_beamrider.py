@@ -162,6 +162,12 @@ def test_ppo_trains_resumes_and_exports(tmp_path):
     assert result.returns.shape == (2,) and (result.lengths > 0).all()
     assert ((result.action_match >= 0) & (result.action_match <= 1)).all()
 
+    # a run killed between checkpoints logged rows past the checkpoint: resuming drops them
+    with (run / CURVE_FILE).open("a") as stream:
+        stream.write(curve[-1].replace("3,", "4,", 1) + "\n")
+    train_atari_ppo("beamrider", run, TINY)  # already at its last update: only trims
+    assert (run / CURVE_FILE).read_text().splitlines() == curve
+
     with pytest.raises(IcilError, match=r"other settings .*n_steps"):
         train_atari_ppo(
             "beamrider", run, PPOSettings(total_steps=96, n_envs=2, n_steps=8, network=TINY.network)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -41,6 +40,7 @@ from icil.envs.rotated import STACK, require_ale
 from icil.errors import IcilError
 from icil.experts.atari import ATARI_TASKS, CNNShape, save_atari_expert
 from icil.io import atomic_write
+from icil.workers import available_cores
 
 CHECKPOINT_FILE = "checkpoint.npz"
 PROGRESS_FILE = "progress.json"
@@ -246,11 +246,12 @@ def train_atari_ppo(
     torch = _torch()
     if task not in ATARI_TASKS:
         raise IcilError(f"unknown Atari task {task!r}; known: {', '.join(ATARI_TASKS)}")
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(available_cores())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = _settings_for(out, settings or PPOSettings())
     state = _resume(out, settings) or _fresh(settings)
+    _trim_curve(out, state.update)
     envs = _make_envs(task, settings)
     obs, info = envs.reset(seed=settings.seed * 1_000_003 + state.update)
     frame_numbers = info["episode_frame_number"].copy()
@@ -344,7 +345,7 @@ def _make_envs(task: str, settings: PPOSettings):
         life_loss_info=True,
         reward_clipping=False,
         autoreset_mode=AutoresetMode.SAME_STEP,
-        num_threads=min(settings.n_envs, os.cpu_count() or 1),
+        num_threads=min(settings.n_envs, available_cores()),
     )
 
 
@@ -363,6 +364,23 @@ def _curve_row(
         **{key: round(float(value), 6) for key, value in metrics.items()},
         "learning_rate": lr,
     }
+
+
+def _trim_curve(out: Path, update: int) -> None:
+    """Drop curve rows past the checkpoint (a run killed between checkpoints logged them, and
+    resumes from the checkpoint's update)."""
+    path = out / CURVE_FILE
+    if not path.exists():
+        return
+    with path.open(newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    kept = [row for row in rows if int(row["update"]) <= update]
+    if len(kept) < len(rows):
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=CURVE_COLUMNS)
+        writer.writeheader()
+        writer.writerows(kept)
+        atomic_write(path, text.getvalue().encode())
 
 
 def _append_curve(out: Path, row: dict) -> None:
