@@ -4,8 +4,8 @@ train0 and in the test environment, with every core and with one (``ICIL_CORES``
     python benchmarks/eval_speed.py [--cores 2,1] [--episodes 300]
 
 Each measurement runs in a fresh process (the core count is read at import). Prints one JSON line
-per core count: wall and CPU seconds (this process and its environment workers), and a digest of
-the returns, which must be the same for every core count.
+per core count: wall seconds, this process's CPU seconds (its environment workers' are not
+counted), and a digest of the returns, which must be the same for every core count.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import argparse
 import hashlib
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -30,12 +29,10 @@ def _measure(policy_dir: Path, episodes: int) -> dict:
     started, cpu = time.perf_counter(), time.process_time()
     rows = evaluate_policy(policy, get_suite("lunarlander"), episodes=episodes)
     wall = time.perf_counter() - started
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     digest = hashlib.sha256(rows["return"].to_numpy().tobytes()).hexdigest()[:16]
     return {
         "wall_s": round(wall, 1),
         "cpu_s_this_process": round(time.process_time() - cpu, 1),
-        "cpu_s_workers": round(children.ru_utime + children.ru_stime, 1),
         "mean_test_return": round(float(rows.loc[rows["env"] == "test", "return"].mean()), 3),
         "returns_digest": digest,
     }
