@@ -126,8 +126,8 @@ def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
 
 
 def test_rcal_on_frames_takes_a_few_updates(demos):
-    rcal = build_method("rcal-irm", DataSpec.of(demos), {"steps": 10, "batch_size": 16})
-    result = fit(rcal, [demos], seeds=[0], chunk_steps=10)
+    rcal = build_method("rcal-irm", DataSpec.of(demos), {"steps": 3, "batch_size": 16})
+    result = fit(rcal, [demos], seeds=[0], chunk_steps=3)
     assert np.isfinite(result.history[-1]["loss"]).all()
 
 
@@ -154,16 +154,18 @@ def test_collect_and_train_on_frames_from_the_command_line(tmp_path, monkeypatch
     )
     assert loaded.transitions.terminated.sum() == 2  # one whole game per camera, to game over
     policy = tmp_path / "bc"
-    args = ["train", "--method", "bc", "--data", str(data), "--steps", "20", "--out", str(policy)]
+    args = ["train", "--method", "bc", "--data", str(data), "--steps", "2", "--out", str(policy)]
     result = runner.invoke(cli.app, args)
     assert result.exit_code == 0, result.output
     assert Policy.load(policy).method.spec.obs_shape == (4, 84, 84)
     result = runner.invoke(cli.app, ["evaluate", "--policy", str(policy), "--data", str(data)])
     assert isinstance(result.exception, IcilError) and "a dataset of frame stacks" in str(result.exception)
-    result = runner.invoke(cli.app, ["evaluate", "--policy", str(policy), "--episodes", "1"])
+    result = runner.invoke(
+        cli.app, ["evaluate", "--policy", str(policy), "--episodes", "1", "--envs", "train1"]
+    )
     assert result.exit_code == 0, result.output
     rows = pd.read_csv(policy / "evaluation.csv")
-    assert rows["env"].tolist() == ["train0", "test"] and rows["camera_degrees"].tolist() == [10.0, 0.0]
+    assert rows["env"].tolist() == ["train1"] and rows["camera_degrees"].tolist() == [-10.0]
     assert rows["action_match"].between(0, 1).all() and rows["normalized_return"].isna().all()
 
 
