@@ -17,7 +17,7 @@ import os
 import re
 import shutil
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn, Self
@@ -257,8 +257,30 @@ def save_dataset(path: Path, transitions: Transitions, manifest: Mapping[str, An
     Refuses to overwrite an existing dataset. Files are written to a temporary directory first
     and moved into place, so an interrupted save leaves nothing half-written.
     """
+    fields = {
+        "n_actions": int(transitions.n_actions),
+        "obs_dim": int(transitions.obs_dim),
+        "optional_fields": list(transitions.optional_fields),
+        "counts": {
+            name: int(c) for name, c in zip(transitions.env_names, transitions.env_counts(), strict=True)
+        },
+    }
+    return write_dataset_dir(
+        path, transitions.env_names, lambda index: transitions.for_env(index).arrays(), {**manifest, **fields}
+    )
+
+
+def write_dataset_dir(
+    path: Path,
+    env_names: Sequence[str],
+    env_arrays: Callable[[int], Mapping[str, np.ndarray]],
+    manifest: Mapping[str, Any],
+) -> Path:
+    """A dataset directory at ``path`` (new or empty): ``<env>.npz`` of ``env_arrays(index)`` per
+    environment and ``manifest`` with the schema version, environment names and files, written to
+    a staging directory and moved into place at once."""
     path = Path(path)
-    unsafe = [name for name in transitions.env_names if not _is_archive_name(f"{name}.npz")]
+    unsafe = [name for name in env_names if not _is_archive_name(f"{name}.npz")]
     if unsafe:
         raise IcilError(
             f"{path}: environment names {unsafe!r} cannot name files (no '/', '\\' or leading '.')"
@@ -269,22 +291,14 @@ def save_dataset(path: Path, transitions: Transitions, manifest: Mapping[str, An
     staging = staging_directory(path)
     try:
         files = {}
-        for index, name in enumerate(transitions.env_names):
-            part = transitions.for_env(index)
-            file = f"{name}.npz"
-            np.savez_compressed(staging / file, **part.arrays())
-            files[name] = file
+        for index, name in enumerate(env_names):
+            files[name] = f"{name}.npz"
+            np.savez_compressed(staging / files[name], **env_arrays(index))
         full_manifest = {
             **manifest,
             "schema_version": SCHEMA_VERSION,
-            "env_names": list(transitions.env_names),
-            "n_actions": int(transitions.n_actions),
-            "obs_dim": int(transitions.obs_dim),
-            "optional_fields": list(transitions.optional_fields),
+            "env_names": list(env_names),
             "files": files,
-            "counts": {
-                name: int(c) for name, c in zip(transitions.env_names, transitions.env_counts(), strict=True)
-            },
         }
         (staging / MANIFEST).write_text(json.dumps(full_manifest, indent=2, sort_keys=True) + "\n")
         if path.exists():

@@ -13,9 +13,6 @@ validated the same way: a wrong field is an ``IcilError`` naming the file and th
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,9 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from icil.data import MANIFEST, SCHEMA_VERSION, Dataset, EnvRows, _rows, read_json_object, read_npz
+from icil.data import MANIFEST, Dataset, EnvRows, _rows, read_json_object, read_npz, write_dataset_dir
 from icil.errors import IcilError
-from icil.io import staging_directory
 
 OBSERVATION_KIND = "frames"
 FRAME_SHAPE = (84, 84)
@@ -250,9 +246,9 @@ class EpisodeFrames:
         rows["next_frames"].append(stacks[1:])
         rows["actions"].append(np.asarray(actions))
         rows["rewards"].append(np.asarray(rewards, dtype=np.float32))
-        ends = np.zeros(steps, dtype=bool)
-        rows["terminated"].append(ends | (np.arange(steps) == steps - 1) & terminated)
-        rows["truncated"].append(ends | (np.arange(steps) == steps - 1) & truncated)
+        last = np.arange(steps) == steps - 1
+        rows["terminated"].append(last & terminated)
+        rows["truncated"].append(last & truncated)
         rows["env_ids"].append(np.full(steps, env_id))
         rows["episode_ids"].append(np.full(steps, episode_id))
         rows["timesteps"].append(np.arange(steps))
@@ -274,36 +270,19 @@ def _dtype(name: str) -> type:
 
 def save_frame_dataset(path: Path, transitions: FrameTransitions, manifest: Mapping[str, Any]) -> Path:
     """Write ``transitions`` under ``path`` (new or empty), one archive per environment, atomically."""
-    path = Path(path)
-    if path.exists() and any(path.iterdir()):
-        raise IcilError(f"{path}: directory is not empty; choose a new --out or remove it first")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = staging_directory(path)
-    try:
-        files = {}
-        for index, name in enumerate(transitions.env_names):
-            part = _own_frames(transitions.for_env(index))
-            files[name] = f"{name}.npz"
-            np.savez_compressed(staging / files[name], frames=part.frames, **part.row_arrays())
-        full = {
-            **manifest,
-            "schema_version": SCHEMA_VERSION,
-            "observation": OBSERVATION_KIND,
-            "obs_shape": list(transitions.obs_shape),
-            "env_names": list(transitions.env_names),
-            "n_actions": transitions.n_actions,
-            "optional_fields": list(transitions.optional_fields),
-            "files": files,
-            "counts": dict(zip(transitions.env_names, map(int, transitions.env_counts()), strict=True)),
-        }
-        (staging / MANIFEST).write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
-        if path.exists():
-            path.rmdir()
-        os.replace(staging, path)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return path
+
+    def env_arrays(index: int) -> dict[str, np.ndarray]:
+        part = _own_frames(transitions.for_env(index))
+        return {"frames": part.frames, **part.row_arrays()}
+
+    fields = {
+        "observation": OBSERVATION_KIND,
+        "obs_shape": list(transitions.obs_shape),
+        "n_actions": transitions.n_actions,
+        "optional_fields": list(transitions.optional_fields),
+        "counts": dict(zip(transitions.env_names, map(int, transitions.env_counts()), strict=True)),
+    }
+    return write_dataset_dir(path, transitions.env_names, env_arrays, {**manifest, **fields})
 
 
 def _own_frames(part: FrameTransitions) -> FrameTransitions:
