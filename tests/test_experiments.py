@@ -82,6 +82,7 @@ def test_a_failing_cell_is_recorded_and_the_sweep_goes_on(tmp_path):
     assert len(ResultsTable(path).finished(retry_failed=True)) == 1
 
 
+@pytest.mark.slow  # starting a local Ray cluster alone takes about a minute on 2 cores
 def test_ray_backend_gives_the_same_rows(tmp_path, grid_file):
     pytest.importorskip("ray")
     local = run_grid(load_grid("figure3", file=grid_file), tmp_path / "local")[0]

@@ -181,3 +181,63 @@ def test_edm_on_frames_samples_in_pixel_space(demos):
     assert buffer.shape == (32, 4, 84, 84) and np.isfinite(buffer).all()
     assert buffer.min() > -0.1 and buffer.max() < 1.1  # chains start in U(0, 1), the scaled pixels' range
     assert np.isfinite(result.history[-1]["loss"]).all()
+
+
+def test_patch_transposed_conv_is_the_transposed_convolution():
+    from icil.algorithms.nets import PatchTransposedConv
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 3, 4, 5)).astype(np.float32)
+    for kernel, stride in ((3, 1), (4, 2), (8, 4)):
+        layer = PatchTransposedConv(6, kernel, stride)
+        params = layer.init(jax.random.PRNGKey(0), x)
+        params = jax.tree.map(lambda p: rng.normal(size=p.shape).astype(np.float32), params)
+        k, b = np.asarray(params["params"]["kernel"]), np.asarray(params["params"]["bias"])
+        expected = np.zeros((2, (3 - 1) * stride + kernel, (4 - 1) * stride + kernel, 6), np.float32) + b
+        for h in range(3):  # the definition: each input pixel adds its kernel-weighted patch
+            for w in range(4):
+                patch = np.einsum("nc,ijcf->nijf", x[:, h, w], k)
+                expected[:, h * stride : h * stride + kernel, w * stride : w * stride + kernel] += patch
+        np.testing.assert_allclose(np.asarray(layer.apply(params, x)), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_icil_initialises_convolutions_with_flax_lecun_normal(demos):
+    from icil.algorithms.icil import init_dense_params
+
+    icil = build_method("icil", DataSpec.of(demos), {"ebm_buffer_size": 16})
+    templates = icil.param_templates()["nets"]
+    params = init_dense_params(templates, jax.random.PRNGKey(0))
+    first_conv = np.asarray(params["phi"]["params"]["Conv_0"]["kernel"])  # (8, 8, 4, 32)
+    assert first_conv.shape == (8, 8, 4, 32) and abs(first_conv.std() - (1 / 256) ** 0.5) < 0.005
+    stacked = np.asarray(params["mu"]["params"]["Conv_1"]["kernel"])  # (2 envs, 4, 4, 32, 64)
+    assert stacked.shape == (2, 4, 4, 32, 64) and abs(stacked.std() - (1 / 512) ** 0.5) < 0.002
+    last = np.asarray(params["psi"]["params"]["PatchTransposedConv_2"]["kernel"])  # (8, 8, 32, 4)
+    assert abs(last.std() - (1 / (8 * 8 * 32)) ** 0.5) < 0.003
+    assert np.abs(first_conv).max() <= 2 * (1 / 256) ** 0.5 / 0.8796 + 1e-6  # truncated at 2 sigma
+
+
+def test_icil_on_frames_decodes_stacks_and_models_the_newest_frame(demos):
+    spec = DataSpec.of(demos)
+    config = {"steps": 3, "batch_size": 16, "ebm_steps": 3, "ebm_batch_size": 16, "ebm_buffer_size": 64}
+    icil = build_method("icil", spec, config)
+    assert icil.energy_dim == 42 * 42
+    view = np.asarray(icil.energy_view(demos.obs[:2]))
+    newest = demos.obs[:2, -1].astype(np.float32) / 255
+    np.testing.assert_allclose(view[0, :3], newest[0, :2, :6].reshape(2, 3, 2).mean(axis=(0, 2)), atol=1e-6)
+    nets = icil.init_nets(jax.random.PRNGKey(0))
+    decoded = icil.psi.apply(nets["psi"], np.zeros((5, 2 * icil.config.rep_size), np.float32))
+    assert decoded.shape == (5, 4, 84, 84)
+
+    result = fit(icil, [demos], seeds=[0], chunk_steps=3)
+    energy, policy = result.history[0], result.history[-1]
+    assert energy["phase"] == "energy" and policy["phase"] == "policy"
+    for name in ("loss_pi", "loss_dyn", "loss_inv", "loss_mi", "loss_energy"):
+        assert np.isfinite(policy[name]).all(), name
+    assert policy["loss_dyn"][0] > 100  # the squared error summed over a stack's 28,224 pixels
+    assert np.asarray(result.state.energy.buffer[0]).shape == (64, 42 * 42)
+    fresh = np.asarray(icil.init(jax.random.PRNGKey(0)).energy.buffer)
+    assert fresh.min() >= 0 and fresh.max() <= 1  # chains start in U(0, 1), the scaled pixels' range
+    trained = Policy(icil, jax.vmap(icil.policy_params)(result.state), (0,))
+    assert trained.act(demos.obs[:4]).shape == (1, 4)
+    with pytest.raises(IcilError, match="ebm_frame_pool"):
+        build_method("icil", spec, {"ebm_frame_pool": 5})

@@ -563,14 +563,43 @@ def _scan_program(method: Method, phase: Phase, length: int, unroll: bool) -> Ca
             return (state, key), metrics
 
         steps = first_step + jnp.arange(length, dtype=jnp.int32)
-        (state, key), metrics = jax.lax.scan(one_step, (state, key), steps, unroll=unroll)
+        if unroll:
+            # A Python loop: even fully unrolled, lax.scan leaves a one-trip while loop, inside which
+            # XLA's CPU backend runs ICIL's frame update (1 run) in 3.7 s instead of 0.35 s.
+            carry, per_step = (state, key), []
+            for i in range(length):
+                carry, metrics = one_step(carry, steps[i])
+                per_step.append(metrics)
+            (state, key), metrics = carry, jax.tree.map(lambda *parts: jnp.stack(parts), *per_step)
+        else:
+            (state, key), metrics = jax.lax.scan(one_step, (state, key), steps)
         return state, key, jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
-    program = jax.jit(jax.vmap(run, in_axes=(0, 0, 0, None)))
+    program = jax.jit(
+        _loop_over_runs(run) if method.spec.is_frames else jax.vmap(run, in_axes=(0, 0, 0, None))
+    )
     _PROGRAMS[cache_key] = program
     if len(_PROGRAMS) > _MAX_PROGRAMS:
         _PROGRAMS.popitem(last=False)
     return program
+
+
+def _loop_over_runs(run: Callable) -> Callable:
+    """``run`` on each run of a group, one after the other inside one program, outputs stacked.
+
+    On frames this replaces ``vmap``: a vmapped CNN (one set of weights per run) becomes a grouped
+    convolution, which XLA's CPU backend differentiates far slower than plain ones (ICIL's update on
+    one run of 64 stacks: 0.66 s vmapped, 0.39 s plain).
+    """
+
+    def looped(state: State, key: jax.Array, data: RunData, first_step: jax.Array):
+        outputs = [
+            run(*jax.tree.map(lambda x, i=i: x[i], (state, key, data)), first_step)
+            for i in range(key.shape[0])
+        ]
+        return jax.tree.map(lambda *parts: jnp.stack(parts), *outputs)
+
+    return looped
 
 
 def flops_per_update(method: Method, phase: Phase, example: Transitions) -> float:

@@ -109,7 +109,8 @@ class PCDSettings:
 
     ``ascent`` flips the Langevin gradient step (the official code's sign error) and
     ``grad_clip_norm`` clips the parameter gradient's global norm (the official code clips at 0.1;
-    ``None`` leaves it unclipped, as the paper describes).
+    ``None`` leaves it unclipped, as the paper describes). ``start_range`` is the uniform range of
+    fresh chain starts: U(-1, 1) in the paper; U(0, 1) for pixels scaled to [0, 1].
     """
 
     chain_steps: int = 100
@@ -118,6 +119,7 @@ class PCDSettings:
     reinit_prob: float = 0.05
     ascent: bool = False
     grad_clip_norm: float | None = None
+    start_range: tuple[float, float] = (-1.0, 1.0)
 
 
 class EnergyTrainState(NamedTuple):
@@ -172,12 +174,14 @@ def pcd_update(
 ) -> tuple[EnergyTrainState, dict[str, jax.Array]]:
     """One iteration of Algorithm 1.
 
-    Draw chain starts x^0 from the buffer (fresh U(-1, 1) with probability ``reinit_prob``), run
+    Draw chain starts x^0 from the buffer (fresh U(start_range) with probability ``reinit_prob``), run
     K Langevin steps x^k = x^{k-1} - alpha grad_x E(x^{k-1}) + omega, take x^- = Omega(x^K),
     step the parameters on grad (L_CD + L_RG), and write x^- back to the buffer slots it came from.
     """
     start_key, chain_key = jax.random.split(key)
-    starts, index = draw_chain_starts(state.buffer, start_key, positives.shape[0], settings.reinit_prob)
+    starts, index = draw_chain_starts(
+        state.buffer, start_key, positives.shape[0], settings.reinit_prob, *settings.start_range
+    )
 
     def energy(x: jax.Array) -> jax.Array:
         return energy_values(network, state.model.params, x)

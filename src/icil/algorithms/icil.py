@@ -12,6 +12,15 @@ Modules (2x64 ELU MLPs, appendix E; representation size ``rep_size``):
     pi(a | s)                            the policy, on the causal representation only
     E(x)                                 energy model of expert observations (2x64 ReLU), pre-trained
 
+On frame stacks (BeamRider, appendix E) phi and mu^e are the pixel CNN (``FrameCNN``) and psi is
+the transposed-convolution decoder (``FrameDecoder``) predicting the next stack in pixels scaled to
+[0, 1]; the other networks are as on vectors. The paper does not say what E sees on BeamRider: here
+it is the MLP on the newest frame of the stack, average-pooled ``ebm_frame_pool`` times (42x42 by
+default). Langevin chains in the full 4x84x84 stack through a CNN cost 100 CNN gradients per energy
+update (about as much as the whole policy phase); the newest frame carries what the expert's state
+distribution is about (the ship, the beams, the enemies), and pooling by 2 keeps sprites a few
+pixels wide.
+
 The per-environment modules mu^e and g_eta^e are stacked parameters (leading environment axis);
 every sample is routed to its own environment's modules by its env id, inside one jitted update.
 
@@ -41,6 +50,7 @@ estimate and is not reproduced.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -53,7 +63,7 @@ from icil.algorithms import energy as ebm
 from icil.algorithms import mine
 from icil.algorithms.base import Batch, DataSpec, Method, MethodConfig, Metrics, Params, Phase
 from icil.algorithms.gumbel import straight_through_gumbel_softmax
-from icil.algorithms.nets import MLP
+from icil.algorithms.nets import MLP, FrameDecoder, observation_network
 from icil.algorithms.train_state import TrainState
 from icil.errors import IcilError
 
@@ -98,6 +108,8 @@ class ICILConfig(MethodConfig):
     ebm_noise: float = 0.01
     ebm_buffer_size: int = 10_000
     ebm_reinit_prob: float = 0.05
+    ebm_frame_pool: int = 2
+    """On frames: the energy model sees the stack's newest frame average-pooled by this factor."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -107,7 +119,14 @@ class ICILConfig(MethodConfig):
             raise IcilError(
                 f"config field 'dyn_scale' must be one of {', '.join(DYN_SCALES)}, got {self.dyn_scale!r}"
             )
-        for name in ("rep_size", "ebm_steps", "ebm_batch_size", "ebm_chain_steps", "ebm_buffer_size"):
+        for name in (
+            "rep_size",
+            "ebm_steps",
+            "ebm_batch_size",
+            "ebm_chain_steps",
+            "ebm_buffer_size",
+            "ebm_frame_pool",
+        ):
             if getattr(self, name) < 1:
                 raise IcilError(f"config field '{name}' must be at least 1, got {getattr(self, name)}")
         for name in ("ebm_learning_rate", "ebm_step_size", "gumbel_temperature"):
@@ -168,11 +187,13 @@ def dynamics_loss(
     next_obs: jax.Array, predicted: jax.Array, per_element_mean: bool = False, standardized: bool = False
 ) -> jax.Array:
     """L_dyn = 1/N sum_i || x_{i+1} - psi(g_s(phi(x_i), a_i), g_eta^{e_i}(mu^{e_i}(x_i), a_i)) ||^2
-    (paper eq. 2, Algorithm 2). ``per_element_mean`` also averages over dimensions (``nn.MSELoss``);
-    ``standardized`` divides dimension j by Var_batch(x_{t+1, j}) (at least ``MIN_DYN_VARIANCE``)."""
+    (paper eq. 2, Algorithm 2; a frame stack's norm runs over all its pixels). ``per_element_mean``
+    also averages over dimensions (``nn.MSELoss``); ``standardized`` divides dimension j by
+    Var_batch(x_{t+1, j}) (at least ``MIN_DYN_VARIANCE``)."""
     squared = (next_obs - predicted) ** 2
     if standardized:
         squared = squared / sg(jnp.maximum(next_obs.var(axis=0), MIN_DYN_VARIANCE))
+    squared = squared.reshape(squared.shape[0], -1)
     return squared.mean() if per_element_mean else squared.sum(axis=-1).mean()
 
 
@@ -193,16 +214,24 @@ def energy_loss(energies: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------- routing
 
 
-def apply_per_env(network: MLP, stacked_params: Params, inputs: jax.Array, env_ids: jax.Array) -> jax.Array:
+def apply_per_env(network: Any, stacked_params: Params, inputs: jax.Array, env_ids: jax.Array) -> jax.Array:
     """``network`` with environment ``env_ids[i]``'s parameters on row ``inputs[i]``.
 
     ``stacked_params`` has a leading environment axis. All environments' modules run on the whole
-    batch (one batched matmul per layer) and each row keeps its own environment's output through a
-    one-hot mask, so a sample's gradient reaches only its own environment's parameters. Measured
-    on a 2x64 MLP, 2 environments, 10 vmapped runs (forward + backward): 117 us per run, against
-    119 us for a gather of the outputs and 385 us for gathering per-sample weights by env id.
+    batch and each row keeps its own environment's output through a one-hot mask, so a sample's
+    gradient reaches only its own environment's parameters. On vectors the environments are one
+    vmapped (batched) matmul per layer: measured on a 2x64 MLP, 2 environments, 10 vmapped runs
+    (forward + backward), 117 us per run, against 119 us for a gather of the outputs and 385 us for
+    gathering per-sample weights by env id. On frames they are a loop: a vmapped CNN becomes a
+    grouped convolution, which XLA's CPU backend differentiates 3.5x slower than two plain ones.
     """
-    outputs = jax.vmap(network.apply, in_axes=(0, None))(stacked_params, inputs)  # (E, N, out)
+    if inputs.ndim > 2:
+        n_envs = jax.tree.leaves(stacked_params)[0].shape[0]
+        outputs = jnp.stack(
+            [network.apply(jax.tree.map(lambda p, e=e: p[e], stacked_params), inputs) for e in range(n_envs)]
+        )
+    else:
+        outputs = jax.vmap(network.apply, in_axes=(0, None))(stacked_params, inputs)  # (E, N, out)
     mask = jax.nn.one_hot(env_ids, outputs.shape[0], dtype=outputs.dtype).T  # (E, N)
     return jnp.einsum("en,eno->no", mask, outputs)
 
@@ -212,9 +241,9 @@ _TRUNCATED_NORMAL_STD = 0.87962566103423978
 
 
 def init_dense_params(templates: Any, key: jax.Array) -> Any:
-    """Parameters shaped like ``templates`` (trees of ``nn.Dense`` params, possibly stacked), with
-    Flax's ``nn.Dense`` defaults: LeCun-normal kernels (a normal truncated to [-2, 2], scaled to std
-    sqrt(1 / fan_in)) and zero biases.
+    """Parameters shaped like ``templates`` (trees of Flax ``Dense``, ``Conv`` and ``ConvTranspose``
+    params, possibly stacked on a leading axis), with Flax's defaults: LeCun-normal kernels (a normal
+    truncated to [-2, 2], scaled to std sqrt(1 / fan_in)) and zero biases.
 
     All kernels come from one draw: compiling one random draw takes a fraction of a second, where
     Flax's ``init`` compiles one per layer (about 10 s for ICIL's 30 layers on a 2-core CPU).
@@ -225,7 +254,7 @@ def init_dense_params(templates: Any, key: jax.Array) -> Any:
     values, offset = [], 0
     for path, leaf in paths:
         if _is_kernel(path):
-            scale = (1.0 / leaf.shape[-2]) ** 0.5 / _TRUNCATED_NORMAL_STD  # fan_in: the input axis
+            scale = (1.0 / _fan_in(leaf.shape)) ** 0.5 / _TRUNCATED_NORMAL_STD
             values.append((draw[offset : offset + leaf.size].reshape(leaf.shape) * scale).astype(leaf.dtype))
             offset += leaf.size
         else:
@@ -238,9 +267,16 @@ def _is_kernel(path: tuple) -> bool:
     name = getattr(last, "key", getattr(last, "name", None))
     if name not in ("kernel", "bias"):
         raise IcilError(
-            f"cannot initialise parameter {jax.tree_util.keystr(path)}: not a Dense kernel or bias"
+            f"cannot initialise parameter {jax.tree_util.keystr(path)}: not a layer's kernel or bias"
         )
     return name == "kernel"
+
+
+def _fan_in(shape: tuple[int, ...]) -> int:
+    """A kernel's inputs per output: a dense kernel ``(in, out)`` its input axis; a 2-D (transposed)
+    convolution's ``(kh, kw, in, out)`` its window times its input channels. Counted from the end, so
+    that a stacked leading axis is not."""
+    return shape[-2] if len(shape) <= 3 else math.prod(shape[-4:-1])
 
 
 # --------------------------------------------------------------------------- the method
@@ -250,15 +286,24 @@ class ICIL(Method):
     name = "icil"
     Config = ICILConfig
     needs_every_env = True  # noise encoders mu_e and dynamics g_eta_e per training environment
+    runs_on_frames = True
+    frame_block = 1  # one update holds 5 CNN passes and 2 decoder passes: little to gain from unrolling
 
     def __init__(self, config: ICILConfig, spec: DataSpec) -> None:
         super().__init__(config, spec)
         hidden, rep = config.hidden_sizes, config.rep_size
-        self.phi = MLP(hidden, rep)
-        self.mu = MLP(hidden, rep)
+        if spec.is_frames and any(side % config.ebm_frame_pool for side in spec.input_shape[1:]):
+            raise IcilError(
+                f"config field 'ebm_frame_pool' must divide the frame size {spec.input_shape[1:]}, "
+                f"got {config.ebm_frame_pool}"
+            )
+        if spec.is_frames and spec.input_shape[1:] != (84, 84):
+            raise IcilError(f"ICIL's frame decoder makes 84x84 frames; these are {spec.input_shape[1:]}")
+        self.phi = observation_network(spec.is_frames, hidden, rep)
+        self.mu = observation_network(spec.is_frames, hidden, rep)
         self.g_s = MLP(hidden, rep)
         self.g_eta = MLP(hidden, rep)
-        self.psi = MLP(hidden, spec.obs_dim)
+        self.psi = FrameDecoder(spec.input_shape[0]) if spec.is_frames else MLP(hidden, spec.obs_dim)
         self.c_s = MLP(hidden, spec.n_envs)
         self.T = mine.statistics_network(hidden)
         self.pi = MLP(hidden, spec.n_actions)
@@ -272,34 +317,59 @@ class ICIL(Method):
             reinit_prob=config.ebm_reinit_prob,
             ascent=config.official,
             grad_clip_norm=0.1 if config.official else None,
+            start_range=(0.0, 1.0) if spec.is_frames else (-1.0, 1.0),
         )
 
     # ---------------------------------------------------------------- init
 
+    @property
+    def energy_dim(self) -> int:
+        """The size of what the energy model sees (``energy_view``)."""
+        if not self.spec.is_frames:
+            return self.spec.obs_dim
+        return math.prod(side // self.config.ebm_frame_pool for side in self.spec.input_shape[1:])
+
     def param_templates(self) -> dict[str, Any]:
         """Shapes of every network's parameters (``nets``) and the energy model's (``energy``)."""
-        d, a, r, n_envs = self.spec.obs_dim, self.spec.n_actions, self.config.rep_size, self.spec.n_envs
+        a, r, n_envs = self.spec.n_actions, self.config.rep_size, self.spec.n_envs
         key = jax.random.PRNGKey(0)
+        obs = self.spec.example_input()
 
-        def shapes(network: MLP, width: int, copies: int | None = None) -> Any:
+        def vector(width: int) -> jax.Array:
+            return jnp.zeros((1, width))
+
+        def shapes(network: Any, example: jax.Array, copies: int | None = None) -> Any:
             def init(k):
-                return network.init(k, jnp.zeros((1, width)))
+                return network.init(k, example)
 
             if copies is None:
                 return jax.eval_shape(init, key)
             return jax.eval_shape(jax.vmap(init), jax.random.split(key, copies))
 
         nets = {
-            "phi": shapes(self.phi, d),
-            "mu": shapes(self.mu, d, n_envs),
-            "g_s": shapes(self.g_s, r + a),
-            "g_eta": shapes(self.g_eta, r + a, n_envs),
-            "psi": shapes(self.psi, 2 * r),
-            "c_s": shapes(self.c_s, r),
-            "T": shapes(self.T, 2 * r),
-            "pi": shapes(self.pi, r),
+            "phi": shapes(self.phi, obs),
+            "mu": shapes(self.mu, obs, n_envs),
+            "g_s": shapes(self.g_s, vector(r + a)),
+            "g_eta": shapes(self.g_eta, vector(r + a), n_envs),
+            "psi": shapes(self.psi, vector(2 * r)),
+            "c_s": shapes(self.c_s, vector(r)),
+            "T": shapes(self.T, vector(2 * r)),
+            "pi": shapes(self.pi, vector(r)),
         }
-        return {"nets": nets, "energy": shapes(self.energy_net, d)}
+        return {"nets": nets, "energy": shapes(self.energy_net, vector(self.energy_dim))}
+
+    def observation_target(self, obs: jax.Array) -> jax.Array:
+        """Observations in psi's output units: frames as pixels scaled to [0, 1]."""
+        return obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs
+
+    def energy_view(self, obs: jax.Array) -> jax.Array:
+        """What the energy model sees: the observation vector, or a stack's newest frame in [0, 1]
+        average-pooled by ``ebm_frame_pool`` and flattened. Takes uint8 stacks and psi's outputs."""
+        if not self.spec.is_frames:
+            return obs
+        newest = self.observation_target(obs)[:, -1]
+        k, (n, height, width) = self.config.ebm_frame_pool, newest.shape
+        return newest.reshape(n, height // k, k, width // k, k).mean(axis=(2, 4)).reshape(n, -1)
 
     def init_nets(self, key: jax.Array) -> dict[str, Params]:
         """Fresh parameters of every trainable network (per-environment ones stacked)."""
@@ -315,7 +385,9 @@ class ICIL(Method):
         extra = self.optimizer.init(self._policy_part(nets)) if self.config.official else ()
         energy = ebm.EnergyTrainState(
             TrainState.create(self.ebm_optimizer, params["energy"]),
-            ebm.init_replay_buffer(buffer_key, self.config.ebm_buffer_size, self.spec.obs_dim),
+            ebm.init_replay_buffer(
+                buffer_key, self.config.ebm_buffer_size, self.energy_dim, *self.pcd.start_range
+            ),
         )
         return ICILState(TrainState.create(self.optimizer, nets), extra, energy)
 
@@ -336,7 +408,7 @@ class ICIL(Method):
     ) -> tuple[ICILState, Metrics]:
         """Algorithm 1 on expert observations; every other network is left untouched."""
         energy, metrics = ebm.pcd_update(
-            self.energy_net, self.ebm_optimizer, self.pcd, state.energy, batch.obs, key
+            self.energy_net, self.ebm_optimizer, self.pcd, state.energy, self.energy_view(batch.obs), key
         )
         return state._replace(energy=energy), metrics
 
@@ -355,7 +427,7 @@ class ICIL(Method):
         cfg = self.config
         gumbel_key, perm_key = jax.random.split(key)
         x, a, env_ids = batch.obs, batch.actions, batch.env_ids
-        a_onehot = jax.nn.one_hot(a, self.spec.n_actions, dtype=x.dtype)
+        a_onehot = jax.nn.one_hot(a, self.spec.n_actions, dtype=jnp.float32)
 
         s = self.phi.apply(nets["phi"], x)
         eta = apply_per_env(self.mu, nets["mu"], x, env_ids)
@@ -376,7 +448,7 @@ class ICIL(Method):
         )
         x_next = self.psi.apply(nets["psi"], jnp.concatenate([s_next, eta_next], axis=-1))
         l_dyn = dynamics_loss(
-            batch.next_obs,
+            self.observation_target(batch.next_obs),
             x_next,
             per_element_mean=cfg.official,
             standardized=cfg.dyn_scale == "standardized",
@@ -400,7 +472,7 @@ class ICIL(Method):
             self.g_eta, frozen["g_eta"], jnp.concatenate([eta_c, a_bar], axis=-1), env_ids
         )
         x_bar = self.psi.apply(frozen["psi"], jnp.concatenate([s_bar, eta_bar], axis=-1))
-        l_energy = energy_loss(ebm.energy_values(self.energy_net, sg(energy_params), x_bar))
+        l_energy = energy_loss(ebm.energy_values(self.energy_net, sg(energy_params), self.energy_view(x_bar)))
 
         terms = {
             "pi": l_pi,

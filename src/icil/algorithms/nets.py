@@ -52,6 +52,64 @@ class FrameCNN(nn.Module):
         return nn.Dense(self.out_size)(x)
 
 
+class PatchTransposedConv(nn.Module):
+    """A VALID transposed convolution (``features`` filters, a square ``kernel`` that is a whole
+    multiple of ``stride``) as one matmul and an overlap-add of shifted blocks:
+
+        y[h s + i, w s + j, f] = b_f + sum_c x[h, w, c] K[i, j, c, f]
+
+    It is the function ``nn.ConvTranspose`` computes (with the kernel's orientation as written), but
+    XLA's CPU backend differentiates it faster: ``FrameDecoder``'s gradient on 64 stacks takes 76 ms,
+    against 279 ms with ``nn.ConvTranspose`` (a dilated convolution), on this project's 2-core CPU.
+    """
+
+    features: int
+    kernel: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        n, height, width, channels = x.shape
+        k, s, f = self.kernel, self.stride, self.features
+        if k % s:
+            raise ValueError(f"kernel {k} is not a multiple of stride {s}")
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, channels, f))
+        bias = self.param("bias", nn.initializers.zeros, (f,))
+        m = k // s
+        patches = jnp.einsum("nhwc,ijcf->nhwijf", x, kernel).reshape(n, height, width, m, s, m, s, f)
+        out = jnp.zeros((n, (height + m - 1) * s, (width + m - 1) * s, f), x.dtype)
+        for a in range(m):  # the kernel's (a, b)-th s x s block lands a*s rows, b*s columns further on
+            for b in range(m):
+                block = patches[:, :, :, a, :, b].transpose(0, 1, 3, 2, 4, 5)
+                block = block.reshape(n, height * s, width * s, f)
+                out = out + jnp.pad(
+                    block, ((0, 0), (a * s, (m - 1 - a) * s), (b * s, (m - 1 - b) * s), (0, 0))
+                )
+        return out + bias
+
+
+class FrameDecoder(nn.Module):
+    """Appendix E's ICIL decoder psi on frames: dense ReLU layers of 64 and 64x7x7, then 3 transposed
+    convolutions mirroring ``FrameCNN`` (3x3 stride 1, 4x4 stride 2, 8x8 stride 4: 7 -> 9 -> 20 -> 84
+    pixels), ReLU between them and a linear last one. Appendix E's "64, 64, 32 filters" is read as the
+    encoder's mirror: the layers take 64, 64 and 32 channels in and give 64, 32 and ``frames`` out.
+    (Read as 64, 64, 32 channels *out* followed by a 1x1 convolution to the frames, the last layer alone
+    is 6.7 GFLOP per 64-stack batch, 16 times the encoder's first layer.) Returns frame stacks
+    ``(n, frames, 84, 84)`` in scaled pixel units."""
+
+    frames: int = 4
+    hidden: int = 64
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        x = nn.relu(nn.Dense(64 * 7 * 7)(x)).reshape(x.shape[0], 7, 7, 64)
+        x = nn.relu(PatchTransposedConv(64, 3, 1)(x))
+        x = nn.relu(PatchTransposedConv(32, 4, 2)(x))
+        x = PatchTransposedConv(self.frames, 8, 4)(x)
+        return jnp.transpose(x, (0, 3, 1, 2))
+
+
 def observation_network(
     spec_is_frames: bool, hidden_sizes: Sequence[int], out_size: int, activation: str = "elu"
 ) -> nn.Module:
