@@ -1,12 +1,14 @@
 """Training speed of any registered method on CartPole-shaped data.
 
     python benchmarks/speed.py --method icil --seeds 10 [--steps 10000] [--set rep_size=32 ...]
+    python benchmarks/speed.py --method icil --seeds 3 --steps 30 --chunk 10 --data beamrider --n-traj 2
 
 Trains ``--seeds`` runs as one program with ``icil.algorithms.fit`` on synthetic CartPole-shaped
 demonstrations (8-dim observations: 4 state variables, 3 spurious copies scaled by the environment
 factor, 1 environment id; 2 actions; 2 training environments; ~2000 transitions, the size of the
 official 10-trajectory buffers), or on real demonstrations with ``--data cartpole`` (needs the
-shipped CartPole expert). Timing comes from the engine's per-chunk hook: the first chunk of each
+shipped CartPole expert) or ``--data beamrider`` (frame stacks of the shipped BeamRider expert's
+games through the two turned cameras, cut at ``--max-steps``). Timing comes from the engine's per-chunk hook: the first chunk of each
 phase includes compilation and is left out of the rates, the rest are steady state.
 
 The last line printed is one JSON object:
@@ -75,6 +77,14 @@ def real_cartpole(n_traj: int, seed: int) -> Transitions:
     return collect(get_suite("cartpole"), n_traj, seed)
 
 
+def real_beamrider(n_traj: int, seed: int, max_steps: int) -> Any:
+    """Frame demonstrations of the shipped BeamRider expert, games cut at ``max_steps``."""
+    from icil.experiments.suites import frame_demonstrations
+    from icil.pixel_suite import PixelSuite
+
+    return frame_demonstrations(PixelSuite("beamrider", max_steps=max_steps), n_traj, seed)
+
+
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     overrides = {}
     for pair in pairs:
@@ -90,12 +100,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="main-phase updates (default: the config's)")
     parser.add_argument("--full-steps", type=int, default=10_000, help="main updates of one full run")
     parser.add_argument("--chunk", type=int, default=250, help="updates per engine chunk")
-    parser.add_argument("--data", choices=["synthetic", "cartpole"], default="synthetic")
+    parser.add_argument("--data", choices=["synthetic", "cartpole", "beamrider"], default="synthetic")
     parser.add_argument("--n-traj", type=int, default=10, help="trajectories per env with --data cartpole")
+    parser.add_argument(
+        "--max-steps", type=int, default=300, help="agent steps per game with --data beamrider"
+    )
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
     args = parser.parse_args()
 
-    data = synthetic_cartpole() if args.data == "synthetic" else real_cartpole(args.n_traj, 0)
+    if args.data == "beamrider":
+        data = real_beamrider(args.n_traj, 0, args.max_steps)
+    else:
+        data = synthetic_cartpole() if args.data == "synthetic" else real_cartpole(args.n_traj, 0)
     overrides = parse_overrides(args.set)
     if args.steps is not None:
         overrides["steps"] = args.steps

@@ -22,6 +22,7 @@ from icil.experiments.suites import (
     suite_kind,
 )
 from icil.metrics import INTERVAL_NAMES, action_matching
+from icil.pixel_suite import PIXEL_TASKS
 from icil.policy import from_fit
 from icil.suites import TASKS
 
@@ -42,7 +43,7 @@ def clinical_cell():
 
 
 def test_every_suite_a_grid_names_has_one_interface_and_an_unknown_one_is_refused_in_one_line():
-    assert set(SUITE_KINDS) == {*TASKS, *table2.CLINICAL_SUITES}
+    assert set(SUITE_KINDS) == {*TASKS, *PIXEL_TASKS, *table2.CLINICAL_SUITES}
     assert all(issubclass(kind, ExperimentSuite) for kind in SUITE_KINDS.values())
     with pytest.raises(IcilError, match="unknown suite 'pong'; choose one of: cartpole") as error:
         suite_kind("pong")

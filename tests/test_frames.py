@@ -241,3 +241,62 @@ def test_icil_on_frames_decodes_stacks_and_models_the_newest_frame(demos):
     assert trained.act(demos.obs[:4]).shape == (1, 4)
     with pytest.raises(IcilError, match="ebm_frame_pool"):
         build_method("icil", spec, {"ebm_frame_pool": 5})
+
+
+BEAMRIDER_GRID = """
+experiment = "figure3"
+suites = ["beamrider"]
+methods = ["bc"]
+n_traj = [1]
+n_spurious = [0]
+ablations = ["full"]
+runs = 1
+episodes = 2
+steps = 10
+eval_envs = ["test", "train0"]
+
+[suite_options]
+max_steps = 40
+"""
+
+
+def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp_path):
+    from icil.experiments.figures import report_directory
+    from icil.experiments.grid import load_grid
+    from icil.experiments.runner import run_grid
+    from icil.pixel_suite import PIXEL_TASKS
+
+    grid_file = tmp_path / "grid.toml"
+    grid_file.write_text(BEAMRIDER_GRID)
+    grid = load_grid("figure3", file=grid_file)
+    grid.check_known()
+    table = run_grid(grid, tmp_path / "results")[0]
+    assert table == tmp_path / "results" / "figure3" / "beamrider" / "results.csv"
+    rows = pd.read_csv(table)
+    assert rows["status"].eq("ok").all(), rows["error"].tolist()
+    assert rows["env"].tolist() == ["test", "train0"] and rows["test_factors"].tolist() == [0, 10]
+    task = PIXEL_TASKS["beamrider"]  # the shipped expert's measured reference normalizes the returns
+    expected = (rows["return"] - task.random_return) / (task.expert_return - task.random_return)
+    np.testing.assert_allclose(rows["normalized_return"], expected)
+    assert rows["action_match"].between(0, 1).all()
+    assert (table.parent / "figure3_beamrider.png") in report_directory(tmp_path / "results")
+
+    on_vectors_only = load_grid("figure3", file=grid_file, methods=["valuedice"])
+    with pytest.raises(IcilError, match="valuedice does not run on frame stacks"):
+        on_vectors_only.check_known()
+    with pytest.raises(IcilError, match="give them to --suite alone"):
+        load_grid("figure3", suites=["beamrider", "cartpole"])
+    quick = load_grid("figure3", suites=["beamrider"], quick=True)
+    assert quick.methods == ("bc", "edm", "icil") and quick.n_traj == (1, 5, 20) and quick.runs == 3
+
+
+def test_returns_are_normalized_only_by_the_reference_of_the_same_weights():
+    from icil.pixel_suite import PIXEL_TASKS, PixelSuite
+
+    task = PIXEL_TASKS["beamrider"]
+    suite = PixelSuite("beamrider")
+    assert suite.normalize(task.expert_return, task.expert_env_steps) == pytest.approx(1.0)
+    with pytest.raises(IcilError, match="no measured reference return"):
+        suite.normalize(600.0, task.expert_env_steps + 1)
+    with pytest.raises(IcilError, match="max_steps must be a whole number"):
+        PixelSuite("beamrider", max_steps=0)

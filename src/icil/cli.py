@@ -34,8 +34,8 @@ ATARI_EXPERTS = ("beamrider",)
 PIXEL_SUITES = ("beamrider",)
 EXPERT_TASKS = "cartpole, acrobot, lunarlander or beamrider"
 """``icil.suites.TASKS``; lunarlander needs the box2d extra."""
-GRID_SUITES = "cartpole, acrobot, lunarlander, icu-hospitals"
-"""``icil.experiments.suites.SUITE_KINDS``: the control suites and the clinical one."""
+GRID_SUITES = "cartpole, acrobot, lunarlander, beamrider, icu-hospitals"
+"""``icil.experiments.suites.SUITE_KINDS``: the control suites, the pixel suite and the clinical one."""
 
 
 def _print_version(value: bool) -> None:

@@ -30,7 +30,8 @@ def evaluate_frame_policy(
         raise IcilError(f"episodes must be at least 1, got {episodes}")
     cameras = {env: suite.camera(env) for env in envs}  # an unknown environment fails before any game
     expert = load_atari_expert(suite.name)
-    reference = suite.task.expert_return
+    trained_steps = expert.metadata.get("env_steps")
+    reference = suite.task.expert_reference(trained_steps)
     rows = []
     for run, seed in enumerate(policy.seeds):
         one = policy.run(run)
@@ -40,7 +41,7 @@ def evaluate_frame_policy(
         for env, degrees in cameras.items():
             result = run_atari_episodes(
                 lambda stacks, one=one: one.act(stacks)[0],
-                expert.settings,
+                suite.game_settings(expert.settings),
                 episodes,
                 first_game,
                 degrees,
@@ -55,7 +56,7 @@ def evaluate_frame_policy(
                     "episodes": episodes,
                     "return": mean,
                     "return_std": float(result.returns.std()),
-                    "normalized_return": float(suite.normalize(mean))
+                    "normalized_return": float(suite.normalize(mean, trained_steps))
                     if reference is not None
                     else float("nan"),
                     "action_match": float(result.action_match.mean()),

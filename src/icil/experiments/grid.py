@@ -55,6 +55,8 @@ EXPERIMENTS = (
     "table2-25",
     "table2-calibration",
 )
+SUITE_GRIDS = ("figure3-beamrider",)
+"""Built-in grids reached through an experiment's ``[suite_grids]`` (``figure3 --suite beamrider``)."""
 DEFAULT_SPACES = "figure3-selected"
 """The grid file whose ``[selection]`` search spaces ``select="train-val"`` uses for a grid without one."""
 SELECT_CHOICES = ("paper", "train-val")
@@ -206,6 +208,12 @@ class Grid:
                         f"unknown method '{method}' for suite {suite}; "
                         f"choose from {', '.join([*METHODS, *references])}"
                     )
+                if suite_kind(suite).kind == "pixels" and not get_method(method).runs_on_frames:
+                    on_frames = [name for name in METHODS if get_method(name).runs_on_frames]
+                    raise IcilError(
+                        f"method {method} does not run on frame stacks (pixels) yet, so it cannot run on "
+                        f"suite {suite}; choose from {', '.join(on_frames)}"
+                    )
         if self.selection is not None:
             self._check_selection([s for s in self.suites if not suite_kind(s).supports_selection])
         for cell in {c.method: c for c in self.cells() if c.learner in METHODS}.values():
@@ -276,6 +284,7 @@ def _suite_env_names(
     """The environments of ``suite`` (building it with every k, N and set of suite options checks
     those too); every variant must have the same ones."""
     from icil.envs.clinical import SUITE_NAME, get_clinical_suite
+    from icil.pixel_suite import CAMERAS, PIXEL_TASKS
     from icil.suites import TASKS
 
     if suite == SUITE_NAME:
@@ -289,8 +298,13 @@ def _suite_env_names(
     elif suite in TASKS:
         built = [control_suite(suite, k, options) for options in option_sets for k in n_spurious]
         names = {(*(env.name for env in s.train_envs()), "test") for s in built}
+    elif suite in PIXEL_TASKS:
+        for options in option_sets:
+            pixel_suite(suite, options)
+        names = {tuple(CAMERAS)}
     else:
-        raise IcilError(f"unknown suite '{suite}'; choose one of: {', '.join([*TASKS, SUITE_NAME])}")
+        known = [*TASKS, *PIXEL_TASKS, SUITE_NAME]
+        raise IcilError(f"unknown suite '{suite}'; choose one of: {', '.join(known)}")
     if len(names) > 1:
         raise IcilError(f"the variants of suite {suite} have different environments: {sorted(names)}")
     return next(iter(names))
@@ -307,6 +321,16 @@ def control_suite(name: str, n_spurious: int, options: dict[str, Any]) -> Any:
             f"suite {name}: unknown suite option(s) in {sorted(options)}; a control suite takes "
             "include_id, stride, protocol and test_factors"
         ) from None
+
+
+def pixel_suite(name: str, options: dict[str, Any]) -> Any:
+    """A pixel suite with a grid's suite options (``max_steps``)."""
+    from icil.pixel_suite import PixelSuite
+
+    unknown = sorted(set(options) - {"max_steps"})
+    if unknown:
+        raise IcilError(f"suite {name}: unknown suite option(s) {unknown}; a pixel suite takes max_steps")
+    return PixelSuite(name, **options)
 
 
 def _check_whole(where: str, value: Any, minimum: int) -> None:
@@ -404,6 +428,9 @@ def load_grid(
     A grid's ``variant_from`` is read inside ``results`` (the results root, default ``results``).
     """
     path, values = _read_grid_file(experiment, file)
+    own_grid = _suites_own_grid(path, values.pop("suite_grids", {}), changes.get("suites"))
+    if own_grid is not None:  # e.g. figure3 --suite beamrider: the pixel suite's methods and sizes
+        return load_grid(own_grid, quick, None, select, n_configs, oracle, results, **changes)
     quick_values = values.pop("quick", {})
     if not isinstance(quick_values, dict):
         raise IcilError(f"{path}: 'quick' must be a table ([quick])")
@@ -447,6 +474,20 @@ def load_grid(
         raise IcilError(f"{path}: incomplete grid ({error})") from None
 
 
+def _suites_own_grid(path: Path, suite_grids: Any, suites: Sequence[str] | None) -> str | None:
+    """The built-in grid that ``suites`` (the --suite option) have in place of this one (a grid's
+    ``[suite_grids]`` table: suite -> grid name), or None where they run in this grid."""
+    if not isinstance(suite_grids, dict):
+        raise IcilError(f"{path}: 'suite_grids' must be a table of suite = grid name")
+    if not suites or not any(suite in suite_grids for suite in suites):
+        return None
+    grids = {suite_grids.get(suite) for suite in suites}
+    if len(grids) > 1:
+        own = ", ".join(f"{suite} ({suite_grids[suite]})" for suite in suites if suite in suite_grids)
+        raise IcilError(f"{path}: {own} run in a grid of their own; give them to --suite alone")
+    return grids.pop()
+
+
 def _use_chosen_variant(path: Path, values: dict[str, Any], results: Path) -> None:
     """Replace ``variant_from`` in a grid's ``values`` by the variant (and its k) that the
     calibration's choice file names; the grid's own ``[suite_options]`` override the variant's
@@ -473,7 +514,7 @@ def _read_grid_file(experiment: str, file: Path | None) -> tuple[Path, dict[str,
         except UnicodeDecodeError:
             raise IcilError(f"{path}: not a text file (a grid is TOML)") from None
     else:
-        if experiment not in EXPERIMENTS:
+        if experiment not in (*EXPERIMENTS, *SUITE_GRIDS):
             raise IcilError(f"unknown experiment '{experiment}'; choose one of: {', '.join(EXPERIMENTS)}")
         path = Path(f"configs/{experiment}.toml")
         text = resources.files("icil.experiments").joinpath(f"configs/{experiment}.toml").read_text()

@@ -1,6 +1,6 @@
 """The suites as an experiment cell sees them: one interface over the control and the clinical suites.
 
-The runner asks a cell's suite for each run's training data, for the rows of a reference method
+The runner asks a cell's suite (control, pixels or clinical) for each run's training data, for the rows of a reference method
 (the clinicians' own actions), for the results-table rows of a trained policy and for a model
 selection; it never asks which suite it has. ``experiment_suite(cell)`` is the one place that does.
 The clinical suite's column-subset reference rows (``covariates-only``, ``spurious-only``) are
@@ -22,9 +22,11 @@ from icil.data import Transitions
 from icil.envs.clinical import get_clinical_suite
 from icil.errors import IcilError
 from icil.experiments import table2
-from icil.experiments.grid import COLUMN_REFERENCES, control_suite
+from icil.experiments.grid import COLUMN_REFERENCES, control_suite, pixel_suite
 from icil.experiments.selection import SearchOutcome, fit_search, search_cell
+from icil.frame_data import FrameTransitions
 from icil.metrics import INTERVAL_NAMES
+from icil.pixel_suite import PIXEL_TASKS, PixelSuite
 from icil.suites import TASKS, ControlSuite
 
 if TYPE_CHECKING:
@@ -122,6 +124,59 @@ class ControlExperiment(ExperimentSuite):
         return Searched(rollout_rows(outcome.rows), outcome, collected + outcome.train_s)
 
 
+@functools.lru_cache(maxsize=8)
+def frame_demonstrations(suite: PixelSuite, n_traj: int, run: int) -> FrameTransitions:
+    """Run ``run``'s expert games through the training cameras (cached: a grid's methods share them;
+    a run of 20 BeamRider games per camera holds about 0.7 GB of frames)."""
+    from icil.collect_frames import collect_frame_demonstrations
+    from icil.experts.atari import load_atari_expert
+
+    expert = load_atari_expert(suite.name)
+    return collect_frame_demonstrations(
+        expert.act,
+        suite.game_settings(expert.settings),
+        suite.train_cameras,
+        n_traj,
+        seed=run,
+        n_actions=suite.n_actions,
+    )
+
+
+@dataclass(frozen=True)
+class PixelExperiment(ExperimentSuite):
+    """A pixel suite (BeamRider through a turned camera): demonstrations of its CNN expert per run,
+    scored by whole games (or games cut at the suite option ``max_steps``)."""
+
+    suite: PixelSuite
+    kind: ClassVar[str] = "pixels"
+
+    @classmethod
+    def of(cls, cell: Cell) -> PixelExperiment:
+        return cls(pixel_suite(cell.suite, dict(cell.suite_options)))
+
+    def to_json(self) -> dict[str, Any]:
+        return self.suite.to_json()
+
+    def training_data(self, cell: Cell) -> list[FrameTransitions]:
+        return [frame_demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
+
+    def evaluate(self, policy: Policy, cell: Cell) -> list[Row]:
+        from icil.evaluate_frames import evaluate_frame_policy
+
+        frame = evaluate_frame_policy(policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes)
+        return [
+            {
+                "run": int(row["run"]),
+                "env": row["env"],
+                "return": row["return"],
+                "normalized_return": row["normalized_return"],
+                "action_match": row["action_match"],
+                "test_factors": f"{row['camera_degrees']:.6g}",  # the camera's rotation in degrees
+            }
+            for row in frame.to_dict("records")
+        ]
+
+
 def rollout_rows(frame: pd.DataFrame) -> list[Row]:
     """``evaluate_policy`` rows as results-table rows (a selection cell's carry their choice)."""
     chosen = ("selection", "config_id", "val_loglik")
@@ -216,6 +271,7 @@ def clinical_rows(rows: list[Row]) -> list[Row]:
 
 SUITE_KINDS: dict[str, type[ExperimentSuite]] = {
     **dict.fromkeys(TASKS, ControlExperiment),
+    **dict.fromkeys(PIXEL_TASKS, PixelExperiment),
     **dict.fromkeys(table2.CLINICAL_SUITES, ClinicalExperiment),
 }
 """The experiment interface of every suite a grid may name."""
