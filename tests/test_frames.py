@@ -300,3 +300,16 @@ def test_returns_are_normalized_only_by_the_reference_of_the_same_weights():
         suite.normalize(600.0, task.expert_env_steps + 1)
     with pytest.raises(IcilError, match="max_steps must be a whole number"):
         PixelSuite("beamrider", max_steps=0)
+
+
+def test_a_beamrider_cell_goes_stale_when_the_shipped_weights_change(tmp_path, monkeypatch):
+    from icil.experiments.grid import load_grid
+    from icil.experts import atari
+    from icil.experts.atari import CNNShape, init_params, save_atari_expert
+
+    cell = load_grid("figure3", suites=["beamrider"], quick=True).cells()[0]
+    shipped = cell.config_hash()
+    shape = CNNShape(filters=(4, 8, 8), hidden=16)
+    save_atari_expert(tmp_path / "beamrider", "beamrider", shape, init_params(shape, jax.random.key(0)), {})
+    monkeypatch.setattr(atari, "WEIGHTS_ROOT", tmp_path)
+    assert cell.config_hash() != shipped  # another demonstrator: the cell runs again

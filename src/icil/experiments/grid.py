@@ -30,6 +30,7 @@ from typing import Any
 from icil.errors import IcilError
 from icil.experiments.selection import Selection, parse_selection
 from icil.io import check_name
+from icil.pixel_suite import PIXEL_TASKS
 
 ABLATIONS: dict[str, dict[str, bool]] = {
     "full": {},
@@ -130,6 +131,10 @@ class Cell:
         method's resolved config, so that changing a default makes earlier rows stale."""
         content = {**self.as_json(), "method_config": self.method_config()}
         content["overrides"] = sorted(self.method_overrides().items())
+        if self.suite in PIXEL_TASKS:  # the pixel expert is still training: new weights, new demonstrations
+            from icil.experts.atari import weights_digest
+
+            content["demonstrator"] = weights_digest(self.suite)
         return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def as_json(self) -> dict[str, Any]:

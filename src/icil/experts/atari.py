@@ -8,6 +8,7 @@ policy logits) and needs JAX only.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -130,6 +131,14 @@ def save_atari_expert(directory: Path, task: str, shape: CNNShape, params: dict,
 
 def flatten_params(params: dict) -> dict[str, np.ndarray]:
     return {"/".join(path): np.asarray(value) for path, value in traverse_util.flatten_dict(params).items()}
+
+
+def weights_digest(task: str) -> str:
+    """A short SHA-256 of the shipped expert's weights file: which demonstrator a result came from."""
+    path = WEIGHTS_ROOT / task / WEIGHTS_FILE
+    if not path.is_file():
+        raise IcilError(f"{path}: no trained {task} expert shipped (train one: icil experts train {task})")
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
 def load_atari_expert(task: str, directory: Path | None = None) -> AtariExpert:
