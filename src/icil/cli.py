@@ -664,7 +664,11 @@ def reproduce(
         str | None, typer.Option(help=f"comma-separated suites: {GRID_SUITES} (default: the grid's)")
     ] = None,
     quick: Annotated[
-        bool, typer.Option(help="reduced grid: 2 runs, N in {1, 10}, 2000 updates, 50 episodes")
+        bool,
+        typer.Option(
+            help="the grid's reduced version (control suites: 2 runs, N in {1, 10}, 2000 updates, 50 "
+            "episodes; beamrider: BC, EDM, ICIL, 3 runs, N in {1, 5, 20}, 2000 updates, 30 games)"
+        ),
     ] = False,
     methods: Annotated[
         str | None, typer.Option(help=f"comma-separated methods: {METHOD_NAMES} (default: the grid's)")
