@@ -4,7 +4,8 @@ A method is a ``Method`` subclass: a frozen config, ``init`` (parameters and opt
 one pytree), one or more ``Phase`` s (a pure, jittable ``update(state, batch, key, step)``), and
 ``logits`` for acting. The engine pads the runs' datasets to a common length, samples mini-batches
 by index inside each run's valid range (pooled, or balanced across environments), and trains all
-runs of a grid cell as one program: ``jit(vmap(lax.scan(update)))`` over chunks of steps.
+runs of a grid cell as one program: ``jit(vmap(lax.scan(update)))`` over chunks of steps (on
+frames, Python loops over the runs and the steps instead: see ``_chunk_program``).
 """
 
 from __future__ import annotations
