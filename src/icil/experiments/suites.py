@@ -164,17 +164,7 @@ class PixelExperiment(ExperimentSuite):
         from icil.evaluate_frames import evaluate_frame_policy
 
         frame = evaluate_frame_policy(policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes)
-        return [
-            {
-                "run": int(row["run"]),
-                "env": row["env"],
-                "return": row["return"],
-                "normalized_return": row["normalized_return"],
-                "action_match": row["action_match"],
-                "test_factors": f"{row['camera_degrees']:.6g}",  # the camera's rotation in degrees
-            }
-            for row in frame.to_dict("records")
-        ]
+        return rollout_rows(frame.rename(columns={"camera_degrees": "factors"}))  # the camera is the factor
 
 
 def rollout_rows(frame: pd.DataFrame) -> list[Row]:
