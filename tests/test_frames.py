@@ -131,6 +131,7 @@ def test_rcal_on_frames_takes_a_few_updates(demos):
     assert np.isfinite(result.history[-1]["loss"]).all()
 
 
+@pytest.mark.slow  # two whole games on the emulator through the CLI: about 20 s
 def test_collect_and_train_on_frames_from_the_command_line(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
@@ -216,6 +217,7 @@ def test_icil_initialises_convolutions_with_flax_lecun_normal(demos):
     assert np.abs(first_conv).max() <= 2 * (1 / 256) ** 0.5 / 0.8796 + 1e-6  # truncated at 2 sigma
 
 
+@pytest.mark.slow  # compiles ICIL's CNNs and decoder: about 20 s
 def test_icil_on_frames_decodes_stacks_and_models_the_newest_frame(demos):
     spec = DataSpec.of(demos)
     config = {"steps": 3, "batch_size": 16, "ebm_steps": 3, "ebm_batch_size": 16, "ebm_buffer_size": 64}

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from icil.experts import load_expert
 from icil.rollout import EpisodeGroup, run_episode_groups
@@ -41,6 +42,7 @@ def fit_in_process(runs: int, cores: int) -> dict:
     return json.loads(output.splitlines()[-1])
 
 
+@pytest.mark.slow  # three training processes: about 25 s
 def test_training_numbers_do_not_depend_on_the_device_count_or_the_run_count():
     one_device = fit_in_process(runs=7, cores=1)
     two_devices = fit_in_process(runs=7, cores=2)
