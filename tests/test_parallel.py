@@ -5,9 +5,11 @@ import os
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+from icil.env_pool import EnvBank
 from icil.experts import load_expert
 from icil.rollout import EpisodeGroup, run_episode_groups
 
@@ -75,3 +77,46 @@ def test_box2d_episodes_in_worker_processes_are_the_episodes_run_here(monkeypatc
         assert np.array_equal(here.lengths, workers.lengths)
         assert np.array_equal(here.action_match, workers.action_match)
     assert len(set(results[2][0].lengths.tolist())) > 1
+
+
+def _wrapped_episode(gym_id, seed, act):
+    """One episode of ``gym.make(gym_id)``, wrappers and all: its states, rewards and end flags."""
+    env = gym.make(gym_id)
+    state, _ = env.reset(seed=seed)
+    states, rewards, ends = [state], [], []
+    while True:
+        state, reward, terminated, truncated, _ = env.step(int(act(state[None])[0]))
+        states.append(state)
+        rewards.append(reward)
+        ends.append((terminated, truncated))
+        if terminated or truncated:
+            return np.array(states), np.array(rewards), ends
+
+
+@pytest.mark.parametrize(("gym_id", "task"), [("LunarLander-v3", "lunarlander"), ("CartPole-v1", "cartpole")])
+def test_the_bank_without_wrappers_steps_the_episodes_of_gym_make(gym_id, task):
+    expert = load_expert(task)
+    seeds = [11, 12, 13]
+    bank = EnvBank(gym_id, len(seeds), workers=1)
+    assert (
+        not isinstance(bank.local.envs[0], gym.Wrapper)
+        and bank.local.limit == gym.spec(gym_id).max_episode_steps
+    )
+    states = [bank.reset(seeds).copy()]  # the bank steps its state array in place
+    running = np.ones(len(seeds), dtype=bool)
+    rewards, ends, last_ends = [], [], []
+    while running.any() and len(states) <= 2 * bank.local.limit:  # no step limit: stop anyway
+        step = bank.step(expert.act(states[-1]), running)
+        states.append(step[0].copy())
+        rewards.append(np.where(running, step[1], np.nan))
+        ends.append((step[2] & running, step[3] & running))
+        running = running & ~step[2] & ~step[3]
+    for i, seed in enumerate(seeds):
+        want_states, want_rewards, want_ends = _wrapped_episode(gym_id, seed, expert.act)
+        n = len(want_rewards)
+        assert np.array_equal(np.stack([s[i] for s in states[: n + 1]]), want_states)
+        assert np.array_equal(np.array([r[i] for r in rewards[:n]]), want_rewards)
+        assert [(bool(t[i]), bool(u[i])) for t, u in ends[:n]] == want_ends
+        last_ends.append(want_ends[-1])
+    if task == "cartpole":  # the expert balances to the step limit, which the bank counts itself
+        assert last_ends == [(False, True)] * len(seeds)

@@ -23,15 +23,40 @@ Step = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """States, rewards, terminated, truncated of every environment of a bank (or of one worker's share)."""
 
 
+BOOKKEEPING_WRAPPERS = (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker)
+"""The wrappers ``gym.make`` adds that change no state, reward or termination, only checks and the step limit."""
+
+
+def bare_env(gym_id: str) -> tuple[gym.Env, int | None]:
+    """``gym.make(gym_id)`` without its bookkeeping wrappers, and the step limit its ``TimeLimit`` set.
+
+    The wrappers cost about a tenth of a LunarLander step in Python; the bank counts the steps
+    itself, so the episodes are the same. An environment with any other wrapper is kept whole.
+    """
+    env = gym.make(gym_id)
+    layer, limit = env, None
+    while isinstance(layer, gym.Wrapper):
+        if not isinstance(layer, BOOKKEEPING_WRAPPERS):
+            return env, None
+        if isinstance(layer, gym.wrappers.TimeLimit):
+            limit = layer._max_episode_steps
+        layer = layer.env
+    return layer, limit
+
+
 class _Envs:
     """Environments stepped one by one, only while their episode runs."""
 
     def __init__(self, gym_id: str, count: int) -> None:
-        self.envs = [gym.make(gym_id) for _ in range(count)]
+        made = [bare_env(gym_id) for _ in range(count)]
+        self.envs = [env for env, _ in made]
+        self.limit = made[0][1] if made else None
+        self.steps = np.zeros(count, dtype=np.int64)
         self.states: np.ndarray | None = None
 
     def reset(self, seeds: Sequence[int]) -> np.ndarray:
         self.states = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds, strict=True)])
+        self.steps[:] = 0
         return self.states
 
     def step(self, actions: np.ndarray, running: np.ndarray) -> Step:
@@ -42,6 +67,9 @@ class _Envs:
         actions = actions.tolist()  # Python ints: the action-space check is faster on them than on np.int64
         for i in np.flatnonzero(running):
             self.states[i], rewards[i], terminated[i], truncated[i], _ = self.envs[i].step(actions[i])
+        if self.limit is not None:
+            self.steps += running
+            truncated |= running & (self.steps >= self.limit)
         return self.states, rewards, terminated, truncated
 
     def close(self) -> None:
