@@ -158,3 +158,56 @@ def test_cells_in_parallel_worker_processes_give_the_same_table(tmp_path, grid_f
     one, two = (numbers(tmp_path / name / "figure3" / "cartpole" / "results.csv") for name in ("one", "two"))
     assert len(one) == 8
     pd.testing.assert_frame_equal(one, two)
+
+
+def test_rows_from_before_a_config_field_existed_stay_current(tmp_path):
+    grid_file = tmp_path / "edm.toml"
+    grid_file.write_text(tiny_grid_toml(episodes=1, steps=5).replace('["bc"]', '["edm"]'))
+    grid = load_grid("figure3", file=grid_file)
+    (cell,) = grid.cells()
+    current, before_energy_weight = cell.config_hashes()  # EDMConfig.ADDED_FIELDS: energy_weight = 1
+    (path,) = run_grid(grid, tmp_path, jobs=1)
+    table = pd.read_csv(path, dtype={"config_hash": str})
+    assert set(table["config_hash"]) == {current}
+    table["config_hash"] = before_energy_weight  # the rows as a sweep wrote them before the field
+    table.to_csv(path, index=False)
+    ran = []
+    run_grid(grid, tmp_path, jobs=1, on_cell=lambda *args: ran.append(args))
+    assert ran == [] and set(pd.read_csv(path, dtype={"config_hash": str})["config_hash"]) == {
+        before_energy_weight
+    }
+
+    grid_file.write_text(grid_file.read_text() + "\n[overrides]\nenergy_weight = 0.5\n")
+    changed = load_grid("figure3", file=grid_file)
+    (changed_cell,) = changed.cells()
+    assert len(changed_cell.config_hashes()) == 1  # another value: no earlier rows compute it
+    run_grid(changed, tmp_path, jobs=1, on_cell=lambda *args: ran.append(args))
+    assert len(ran) == 1
+    after = pd.read_csv(path, dtype={"config_hash": str})
+    superseded = pd.read_csv(path.with_name("superseded.csv"), dtype={"config_hash": str})
+    assert set(after["config_hash"]) == {changed_cell.config_hash()}  # one config per cell in the table
+    pd.testing.assert_frame_equal(superseded, table)  # the earlier rows, kept beside it
+
+
+COMMITTED = [
+    ("figure3", "cartpole"),
+    ("figure3", "acrobot"),
+    ("figure3", "lunarlander"),
+    ("ablations", "cartpole"),
+    ("train-test", "cartpole"),
+    ("noise", "cartpole"),
+]
+
+
+@pytest.mark.parametrize(("experiment", "suite"), COMMITTED)
+def test_the_committed_tables_are_what_a_rerun_keeps(experiment, suite):
+    """Every cell of the paper's grids has its rows in results/ under a hash today's code accepts,
+    so `icil reproduce` reruns nothing there; a changed default that makes them stale fails here."""
+    table = Path(__file__).parents[1] / "results" / experiment / suite / "results.csv"
+    hashes = set(pd.read_csv(table, dtype={"config_hash": str})["config_hash"])
+    stale = [
+        cell.label()
+        for cell in load_grid(experiment, suites=[suite]).cells()
+        if not hashes & set(cell.config_hashes())
+    ]
+    assert stale == []

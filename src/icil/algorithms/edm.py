@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +51,8 @@ class EDMConfig(MethodConfig):
     sgld_noise: float = 0.01
     sgld_reinit: float = 0.05
     energy_weight: float = 1.0  # lambda on L_rho + L_rho^2 (1 in the reference code)
+
+    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = (("energy_weight", 1.0),)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -53,7 +53,7 @@ import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -110,6 +110,15 @@ class ICILConfig(MethodConfig):
     ebm_reinit_prob: float = 0.05
     ebm_frame_pool: int = 2
     """On frames: the energy model sees the stack's newest frame average-pooled by this factor."""
+
+    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = (
+        ("inv_weight", 1.0),
+        ("dyn_weight", 1.0),
+        ("mi_weight", 1.0),
+        ("energy_weight", 1.0),
+        ("dyn_scale", "raw"),
+        ("ebm_frame_pool", 2),  # read on frames only
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -55,7 +55,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -84,6 +84,8 @@ class ValueDICEConfig(MethodConfig):
     gumbel_temperature: float = 1.0
     adam_eps: float = 1e-7
     normalize_states: bool = False
+
+    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = (("normalize_states", False),)
 
     def __post_init__(self) -> None:
         super().__post_init__()

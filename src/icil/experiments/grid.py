@@ -129,7 +129,20 @@ class Cell:
     def config_hash(self) -> str:
         """A hash of everything that determines the cell's numbers (not its wall time), including the
         method's resolved config, so that changing a default makes earlier rows stale."""
-        content = {**self.as_json(), "method_config": self.method_config()}
+        return self.config_hashes()[0]
+
+    def config_hashes(self) -> tuple[str, ...]:
+        """The cell's hash, then the hashes its rows had before each of its method's later fields
+        existed (newest first), as long as those fields keep the values they are computed with."""
+        config = self.method_config()
+        hashes = [self._hash(config)]
+        for earlier in _configs_before_added_fields(self.learner, config):
+            if self._hash(earlier) not in hashes:
+                hashes.append(self._hash(earlier))
+        return tuple(hashes)
+
+    def _hash(self, method_config: dict[str, Any] | None) -> str:
+        content = {**self.as_json(), "method_config": method_config}
         content["overrides"] = sorted(self.method_overrides().items())
         if self.suite in PIXEL_TASKS:  # the pixel expert is still training: new weights, new demonstrations
             from icil.experts.atari import weights_digest
@@ -152,6 +165,22 @@ class Cell:
         extra += f" {self.ablation}" if self.ablation != "full" else ""
         extra += f" {self.selection.rule} x{self.selection.n_configs}" if self.selection else ""
         return f"{self.suite} {self.method} N={self.n_traj}{extra}"
+
+
+def _configs_before_added_fields(learner: str, config: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """``config`` as it was before each of the learner's ``ADDED_FIELDS`` existed, newest first;
+    none from the newest added field whose value differs from its earlier one."""
+    from icil.algorithms import METHODS, get_method
+
+    if config is None or learner not in METHODS:
+        return []
+    earlier, configs = dict(config), []
+    for name, value in reversed(get_method(learner).Config.ADDED_FIELDS):
+        if earlier.get(name) != value:
+            break
+        del earlier[name]
+        configs.append(dict(earlier))
+    return configs
 
 
 @dataclass(frozen=True)

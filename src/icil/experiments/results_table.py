@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from io import StringIO
 from pathlib import Path
 from typing import Any
@@ -52,6 +52,8 @@ ALL_COLUMNS = (*COLUMNS, *OPTIONAL_COLUMNS)
 KEY_COLUMNS = ("experiment", "suite", "method", "n_traj", "n_spurious", "ablation", "config_hash")
 
 
+SUPERSEDED_FILE = "superseded.csv"
+"""Beside a results table: rows of cells that were run again with another config."""
 STATUSES = ("ok", "failed")
 log = logging.getLogger(__name__)
 
@@ -71,7 +73,11 @@ class ResultsTable:
         frame = self.frame if not retry_failed else self.frame[self.frame["status"] == "ok"]
         return {row_key(row) for row in frame[list(KEY_COLUMNS)].to_dict("records")}
 
-    def append(self, rows: Sequence[dict[str, Any]]) -> None:
+    def append(self, rows: Sequence[dict[str, Any]], earlier_hashes: Collection[str] = ()) -> None:
+        """Add a cell's rows. Rows of the same cell under another config hash (not one of
+        ``earlier_hashes``, the hashes the cell's rows had before its config's later fields existed)
+        move to ``superseded.csv`` beside the table: a table holds one config per cell, and the
+        rows of an earlier one are kept."""
         # a row without a choice is a paper-default one (and config_id stays a whole number on disk)
         new = pd.DataFrame([{**SELECTION_COLUMNS, **row} for row in rows], columns=list(ALL_COLUMNS))
         with file_lock(self.path):
@@ -80,11 +86,36 @@ class ResultsTable:
                 # A retried failed cell replaces its failed row.
                 keys = {row_key(row) for row in rows}
                 current = current[~current.apply(lambda r: row_key(r) in keys, axis=1)]
+                current = self._supersede(current, rows, {*earlier_hashes, *(r["config_hash"] for r in rows)})
             if new.empty or current.empty:
                 self.frame = current if new.empty else new
             else:
                 self.frame = pd.concat([current, new], ignore_index=True)
             write_csv(self.frame, self.path)
+
+    def _supersede(
+        self, current: pd.DataFrame, rows: Sequence[dict[str, Any]], kept: set[str]
+    ) -> pd.DataFrame:
+        """``current`` without the rows of ``rows``' cells under a hash not in ``kept``, which are
+        added to ``superseded.csv`` (under the table's lock, held by the caller)."""
+        cells = {row_key(row)[:-1] for row in rows}
+        earlier = current.apply(lambda r: row_key(r)[:-1] in cells and r["config_hash"] not in kept, axis=1)
+        if not earlier.any():
+            return current
+        moved = current[earlier]
+        path = self.path.with_name(SUPERSEDED_FILE)
+        before = read_results(path) if path.exists() else None
+        write_csv(
+            moved if before is None or before.empty else pd.concat([before, moved], ignore_index=True), path
+        )
+        log.warning(
+            "%s: %d row(s) of an earlier config of %s moved to %s",
+            self.path,
+            len(moved),
+            ", ".join(sorted({f"{r['method']} N={r['n_traj']}" for _, r in moved.iterrows()})),
+            SUPERSEDED_FILE,
+        )
+        return current[~earlier]
 
     def reorder(self, order: Callable[[pd.DataFrame], pd.DataFrame]) -> None:
         """Rewrite the table (as on disk, under its lock) with its rows put in ``order``."""

@@ -148,6 +148,15 @@ def _cell_key(cell: Cell) -> tuple:
     return (*cell.key, cell.config_hash())
 
 
+def _cell_keys(cell: Cell) -> list[tuple]:
+    """The cell's key, then the keys its rows had before its method's later config fields existed."""
+    return [(*cell.key, config_hash) for config_hash in cell.config_hashes()]
+
+
+def _is_done(cell: Cell, finished: set[tuple]) -> bool:
+    return any(key in finished for key in _cell_keys(cell))
+
+
 CONFIGS_FILE = "configs.json"
 
 
@@ -286,7 +295,7 @@ def _run_grid_locked(
         path = table_path(out, cell)
         if path not in tables:
             tables[path] = ResultsTable(path)
-    pending = [c for c in cells if _cell_key(c) not in tables[table_path(out, c)].finished(retry_failed)]
+    pending = [c for c in cells if not _is_done(c, tables[table_path(out, c)].finished(retry_failed))]
     runners = {
         "local": functools.partial(_run_local, jobs=jobs),
         "ray": functools.partial(_run_ray, address=address),
@@ -298,7 +307,7 @@ def _run_grid_locked(
             record_curves(path.parent, cell, output.curves, output.search["rows"] if output.search else None)
         if output.search is not None:
             record_search(path.with_name(SEARCH_FILE), cell, output.search["rows"])
-        tables[path].append(output.rows)
+        tables[path].append(output.rows, earlier_hashes=cell.config_hashes())
         searches = {cell.config_hash(): output.search["record"]} if output.search else None
         record_configs(path.with_name(CONFIGS_FILE), [cell], searches)
         if on_cell is not None:
@@ -306,7 +315,7 @@ def _run_grid_locked(
     for table in tables.values():
         table.append([])  # merges what is on disk; writes the table even when nothing ran
         table.reorder(lambda frame: _in_grid_order(frame, cells))
-    for path, table in tables.items():  # cells finished by an earlier sweep too
+    for path, table in tables.items():  # cells finished by an earlier sweep too (with today's hash)
         finished = table.finished()
         done_here = [c for c in cells if table_path(out, c) == path and _cell_key(c) in finished]
         if done_here:
@@ -318,7 +327,7 @@ def _in_grid_order(frame: pd.DataFrame, cells: Sequence[Cell]) -> pd.DataFrame:
     """Rows sorted by their cell's place in the grid (a stable sort; rows of other cells last)."""
     if frame.empty:
         return frame
-    place = {_cell_key(cell): index for index, cell in enumerate(cells)}
+    place = {key: index for index, cell in enumerate(cells) for key in _cell_keys(cell)}
     order = frame.apply(lambda row: place.get(row_key(row), len(place)), axis=1)
     return frame.iloc[np.argsort(order.to_numpy(), kind="stable")].reset_index(drop=True)
 
