@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from icil.env_pool import EnvBank
+from icil.env_pool import EnvBank, IntDiscrete
 from icil.experts import load_expert
 from icil.rollout import EpisodeGroup, run_episode_groups
 
@@ -120,3 +120,11 @@ def test_the_bank_without_wrappers_steps_the_episodes_of_gym_make(gym_id, task):
         last_ends.append(want_ends[-1])
     if task == "cartpole":  # the expert balances to the step limit, which the bank counts itself
         assert last_ends == [(False, True)] * len(seeds)
+
+
+def test_int_discrete_answers_as_gymnasiums_discrete():
+    ours, theirs = IntDiscrete(4, start=1), gym.spaces.Discrete(4, start=1)
+    for value in [0, 1, 4, 5, -1, np.int64(2), np.int64(9), 2.0, "2", True, np.array(3)]:
+        assert ours.contains(value) == theirs.contains(value), value
+    bank = EnvBank("LunarLander-v3", 1, workers=1)
+    assert type(bank.local.envs[0].action_space) is IntDiscrete and bank.local.envs[0].action_space.n == 4

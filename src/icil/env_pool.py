@@ -27,11 +27,25 @@ BOOKKEEPING_WRAPPERS = (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym
 """The wrappers ``gym.make`` adds that change no state, reward or termination, only checks and the step limit."""
 
 
+class IntDiscrete(gym.spaces.Discrete):
+    """A ``Discrete`` space whose membership test takes a Python int without NumPy.
+
+    LunarLander checks every action against its space; gymnasium's check turns an int into a NumPy
+    scalar and looks up its dtype's limits, about 2.5 us a step, a few percent of the step.
+    """
+
+    def contains(self, x: object) -> bool:
+        if type(x) is int:
+            return int(self.start) <= x < int(self.start) + int(self.n)
+        return super().contains(x)
+
+
 def bare_env(gym_id: str) -> tuple[gym.Env, int | None]:
     """``gym.make(gym_id)`` without its bookkeeping wrappers, and the step limit its ``TimeLimit`` set.
 
     The wrappers cost about a tenth of a LunarLander step in Python; the bank counts the steps
     itself, so the episodes are the same. An environment with any other wrapper is kept whole.
+    A ``Discrete`` action space becomes the same ``IntDiscrete`` space.
     """
     env = gym.make(gym_id)
     layer, limit = env, None
@@ -41,6 +55,9 @@ def bare_env(gym_id: str) -> tuple[gym.Env, int | None]:
         if isinstance(layer, gym.wrappers.TimeLimit):
             limit = layer._max_episode_steps
         layer = layer.env
+    space = layer.action_space
+    if type(space) is gym.spaces.Discrete:
+        layer.action_space = IntDiscrete(int(space.n), start=int(space.start), dtype=space.dtype)
     return layer, limit
 
 
@@ -64,9 +81,14 @@ class _Envs:
         rewards = np.zeros(len(self.envs))
         terminated = np.zeros(len(self.envs), dtype=bool)
         truncated = np.zeros(len(self.envs), dtype=bool)
-        actions = actions.tolist()  # Python ints: the action-space check is faster on them than on np.int64
-        for i in np.flatnonzero(running):
-            self.states[i], rewards[i], terminated[i], truncated[i], _ = self.envs[i].step(actions[i])
+        actions = actions.tolist()  # Python ints, which IntDiscrete checks without NumPy
+        moving = np.flatnonzero(running)
+        if len(moving):  # gathered, then written once: a row write per step costs more than the step's Python
+            steps = [self.envs[i].step(actions[i]) for i in moving.tolist()]
+            self.states[moving] = np.stack([step[0] for step in steps])
+            rewards[moving], terminated[moving], truncated[moving] = zip(
+                *(step[1:4] for step in steps), strict=True
+            )
         if self.limit is not None:
             self.steps += running
             truncated |= running & (self.steps >= self.limit)
