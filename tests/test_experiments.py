@@ -211,3 +211,21 @@ def test_the_committed_tables_are_what_a_rerun_keeps(experiment, suite):
         if not hashes & set(cell.config_hashes())
     ]
     assert stale == []
+
+
+def test_a_selected_cell_does_not_supersede_the_paper_default_one(tmp_path):
+    committed = Path(__file__).parents[1] / "results" / "figure3-selected" / "cartpole" / "results.csv"
+    rows = pd.read_csv(committed, dtype={"config_hash": str})
+    bc = rows[(rows["method"] == "bc") & (rows["run"] == 0)].to_dict("records")  # train-val and oracle rows
+    paper = [{**row, "selection": "paper", "config_id": -1, "config_hash": "0" * 12} for row in bc[:1]]
+    table = ResultsTable(tmp_path / "results.csv")
+    table.append(paper)
+    table.append(bc)  # the same cell searched: beside the paper-default rows
+    assert len(pd.read_csv(tmp_path / "results.csv")) == 1 + len(bc)
+    assert not (tmp_path / "superseded.csv").exists()
+    table.append([{**row, "config_hash": "1" * 12} for row in paper])  # the paper cell again, another config
+    after = pd.read_csv(tmp_path / "results.csv", dtype={"config_hash": str})
+    assert sorted(after["config_hash"]) == sorted([bc[0]["config_hash"]] * len(bc) + ["1" * 12])
+    assert pd.read_csv(tmp_path / "superseded.csv", dtype={"config_hash": str})["config_hash"].tolist() == [
+        "0" * 12
+    ]

@@ -77,7 +77,7 @@ class ResultsTable:
         """Add a cell's rows. Rows of the same cell under another config hash (not one of
         ``earlier_hashes``, the hashes the cell's rows had before its config's later fields existed)
         move to ``superseded.csv`` beside the table: a table holds one config per cell, and the
-        rows of an earlier one are kept."""
+        rows of an earlier one are kept. Paper-default and selected rows are different cells."""
         # a row without a choice is a paper-default one (and config_id stays a whole number on disk)
         new = pd.DataFrame([{**SELECTION_COLUMNS, **row} for row in rows], columns=list(ALL_COLUMNS))
         with file_lock(self.path):
@@ -98,8 +98,8 @@ class ResultsTable:
     ) -> pd.DataFrame:
         """``current`` without the rows of ``rows``' cells under a hash not in ``kept``, which are
         added to ``superseded.csv`` (under the table's lock, held by the caller)."""
-        cells = {row_key(row)[:-1] for row in rows}
-        earlier = current.apply(lambda r: row_key(r)[:-1] in cells and r["config_hash"] not in kept, axis=1)
+        cells = {_cell_of(row) for row in rows}
+        earlier = current.apply(lambda r: _cell_of(r) in cells and r["config_hash"] not in kept, axis=1)
         if not earlier.any():
             return current
         moved = current[earlier]
@@ -200,6 +200,12 @@ def _row_problem(record: list[str], header: list[str]) -> str | None:
         except ValueError:
             return f"{column} {row[column]!r} is not a whole number"
     return None
+
+
+def _cell_of(row: Any) -> tuple:
+    """A row's cell without its config: a paper-default cell and a selection cell are two cells."""
+    selection = row["selection"] if "selection" in row else SELECTION_COLUMNS["selection"]
+    return (*row_key(row)[:-1], selection == SELECTION_COLUMNS["selection"])
 
 
 def row_key(row: Any) -> tuple:
