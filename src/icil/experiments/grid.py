@@ -129,26 +129,25 @@ class Cell:
     def config_hash(self) -> str:
         """A hash of everything that determines the cell's numbers (not its wall time), including the
         method's resolved config, so that changing a default makes earlier rows stale."""
-        return self.config_hashes()[0]
+        return _digest({**self._hashed_content(), "method_config": self.method_config()})
 
     def config_hashes(self) -> tuple[str, ...]:
         """The cell's hash, then the hashes its rows had before each of its method's later fields
         existed (newest first), as long as those fields keep the values they are computed with."""
-        config = self.method_config()
-        hashes = [self._hash(config)]
+        content, config = self._hashed_content(), self.method_config()
+        hashes = [_digest({**content, "method_config": config})]
         for earlier in _configs_before_added_fields(self.learner, config):
-            if self._hash(earlier) not in hashes:
-                hashes.append(self._hash(earlier))
-        return tuple(hashes)
+            hashes.append(_digest({**content, "method_config": earlier}))
+        return tuple(dict.fromkeys(hashes))
 
-    def _hash(self, method_config: dict[str, Any] | None) -> str:
-        content = {**self.as_json(), "method_config": method_config}
-        content["overrides"] = sorted(self.method_overrides().items())
+    def _hashed_content(self) -> dict[str, Any]:
+        """What the hash covers besides the method's config."""
+        content = {**self.as_json(), "overrides": sorted(self.method_overrides().items())}
         if self.suite in PIXEL_TASKS:  # the pixel expert is still training: new weights, new demonstrations
             from icil.experts.atari import weights_digest
 
             content["demonstrator"] = weights_digest(self.suite)
-        return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[:12]
+        return content
 
     def as_json(self) -> dict[str, Any]:
         """The cell's fields; ``selection``, ``variant`` and ``suite_options`` only where set, so
@@ -165,6 +164,10 @@ class Cell:
         extra += f" {self.ablation}" if self.ablation != "full" else ""
         extra += f" {self.selection.rule} x{self.selection.n_configs}" if self.selection else ""
         return f"{self.suite} {self.method} N={self.n_traj}{extra}"
+
+
+def _digest(content: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _configs_before_added_fields(learner: str, config: dict[str, Any] | None) -> list[dict[str, Any]]:
