@@ -14,7 +14,7 @@ import pytest
 from icil.envs.clinical import N_COVARIATES, SPURIOUS_MECHANISMS, clinical_suite_from_json, get_clinical_suite
 from icil.errors import IcilError
 from icil.experiments import calibration
-from icil.experiments.calibration import RULE, choose_variant, read_choice, write_calibration
+from icil.experiments.calibration import RULE, RULE_V1, choose_variant, read_choice, write_calibration
 from icil.experiments.grid import load_grid
 from icil.experiments.runner import run_cell, run_grid, table_path
 from icil.experiments.selection import split_holdout
@@ -236,13 +236,16 @@ def test_table2_reads_its_variant_from_the_choice_and_table2_25_adds_the_25_acti
 # --------------------------------------------------------------------------- the rule
 
 
-def synthetic(variant: str, k: int, cov_test: float, bc_test: float, spurious_train=0.7, cov_train=0.9):
+def synthetic(
+    variant: str, k: int, cov_test: float, bc_test: float, spurious_train=0.7, cov_train=0.9, clinician=0.9
+):
     """Two runs of one variant's rows with the given mean AUCs (runs at mean ± 0.01)."""
     rows = []
     for method, test, train in (
         ("covariates-only", cov_test, cov_train),
         ("bc", bc_test, 0.99),
         ("spurious-only", 0.2, spurious_train),
+        ("clinician", clinician, 0.95),
     ):
         for run, shift in ((0, -0.01), (1, 0.01)):
             rows += [
@@ -286,11 +289,44 @@ def test_no_qualifying_variant_names_each_failed_condition():
     frame = frame[~((frame["variant"] == "shared-k1") & (frame["method"] == "spurious-only"))]
     choice = choose_variant(frame)
     assert choice.chosen is None
-    assert "random-k5: condition 1 (covariates-only held-out AUC 0.750 < 0.8)" in choice.reason
+    assert (
+        "random-k5: condition 1 (covariates-only held-out AUC 0.750 < 90% of the clinicians' 0.900 = 0.810)"
+        in choice.reason
+    )
     assert (
         "shared-k1: condition 2" in choice.reason
         and "condition 3 (spurious-only training AUC missing" in choice.reason
     )
+
+
+def test_condition_1_is_relative_to_the_clinicians_in_version_2_and_absolute_in_version_1():
+    # covariates-only at 0.78 with the clinicians at 0.83: 94% of the ceiling, below version 1's 0.8
+    frame = pd.DataFrame(synthetic("shared-k1", 1, 0.78, 0.45, clinician=0.83))
+    assert choose_variant(frame).chosen == "shared-k1"
+    old = choose_variant(frame, RULE_V1)
+    assert old.chosen is None and "condition 1 (covariates-only held-out AUC 0.780 < 0.8)" in old.reason
+    # the same covariates-only under a better ceiling (0.9 x 0.9 = 0.81) fails version 2 too
+    assert choose_variant(pd.DataFrame(synthetic("shared-k1", 1, 0.78, 0.45, clinician=0.9))).chosen is None
+    # without the clinicians' rows there is no ceiling to compare with: condition 1 does not hold
+    no_ceiling = frame[frame["method"] != "clinician"]
+    (check,) = choose_variant(no_ceiling).checks
+    assert not check.conditions[0].passed and "missing" in check.conditions[0].detail
+
+
+def test_the_committed_calibration_files_are_what_the_rule_writes(tmp_path):
+    committed = Path(__file__).parents[1] / "results" / "table2-calibration"
+    for table in committed.glob("*/*/results.csv"):
+        target = tmp_path / table.relative_to(committed)
+        target.parent.mkdir(parents=True)
+        target.write_bytes(table.read_bytes())
+        (target.parent / "configs.json").write_bytes(table.with_name("configs.json").read_bytes())
+    write_calibration(tmp_path)
+    for name in ("calibration.md", "rule.md", "choice.json"):
+        assert (tmp_path / name).read_text() == (committed / name).read_text(), name
+    choice = json.loads((committed / "choice.json").read_text())
+    assert choice["chosen"]["label"] == "complement-k1" and choice["rule"]["version"] == RULE.version
+    (earlier,) = choice["earlier_rules"]
+    assert earlier["rule"]["version"] == 1 and earlier["chosen"] is None
 
 
 def test_a_tie_at_three_decimals_goes_to_fewer_features_then_to_the_name():
@@ -334,6 +370,7 @@ def test_a_tiny_calibration_writes_its_tables_rule_and_choice(tmp_path):
         in (root / "calibration.md").read_text()
     )
     assert RULE.text()[2] in (root / "rule.md").read_text()
+    assert RULE_V1.text()[2] in (root / "rule.md").read_text()
     choice = json.loads((root / "choice.json").read_text())
     (check,) = choice["variants"]
     assert check["label"] == "shared-k2" and check["suite_options"]["spurious_mechanism"] == "shared"
