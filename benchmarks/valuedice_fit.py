@@ -7,6 +7,13 @@ environment 0. BC is the yardstick (accuracy about 0.975, return 1.0). Only trai
 training environment are used.
 
     python benchmarks/valuedice_fit.py [--configs paper,norm,...] [--episodes 30] [--runs 3]
+    python benchmarks/valuedice_fit.py --diagnose norm     # where and why the actor's errors stay
+
+``--diagnose`` trains the named ValueDICE config and BC on the same data and asks, on the training
+states where ValueDICE's greedy action is not the expert's: how sure the actor is of its wrong
+action, whether BC gets those states right (are they ambiguous?), and whether nu prefers the
+expert's action there (nu(x, a_E) below nu at the other actions: nu points the actor the right
+way and the actor does not follow) or not (nu does not discriminate).
 """
 
 from __future__ import annotations
@@ -44,6 +51,10 @@ CONFIGS: dict[str, tuple[str, dict]] = {
     "norm gamma 0.9": ("valuedice", {**NORM, "gamma": 0.9}),
     "norm gamma 0.5": ("valuedice", {**NORM, "gamma": 0.5}),
     "norm gamma 0": ("valuedice", {**NORM, "gamma": 0.0}),
+    "norm orth 0": ("valuedice", {**NORM, "orthogonal_reg": 0.0}),
+    "norm actor 1e-4 orth 0": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "orthogonal_reg": 0.0}),
+    "norm tau 0.5": ("valuedice", {**NORM, "gumbel_temperature": 0.5}),
+    "norm tau 2": ("valuedice", {**NORM, "gumbel_temperature": 2.0}),
 }
 
 
@@ -68,13 +79,82 @@ def measure(name: str, runs: int, episodes: int, suite_name: str) -> dict:
     }
 
 
+def diagnose(name: str, runs: int, suite_name: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from icil.algorithms.valuedice import normalize
+
+    method_name, config = CONFIGS[name]
+    suite = get_suite(suite_name)
+    datasets = [demonstrations(suite, 20, run) for run in range(runs)]
+    method = build_method(method_name, DataSpec.of(datasets[0]), config)
+    state = fit(method, datasets, seeds=list(range(runs))).state
+    bc = build_method("bc", DataSpec.of(datasets[0]), {})
+    bc_policy = from_fit(bc, fit(bc, datasets, seeds=list(range(runs))).state, tuple(range(runs)), {})
+    policy = from_fit(method, state, tuple(range(runs)), {})
+    per_run = []
+    for run, data in enumerate(datasets):
+        probs = np.asarray(jax.nn.softmax(policy.logits(data.obs)[run]))
+        bc_probs = np.asarray(jax.nn.softmax(bc_policy.logits(data.obs)[run]))
+        greedy, expert = probs.argmax(-1), np.asarray(data.actions)
+        wrong = greedy != expert
+        obs = jnp.asarray(data.obs)
+        if state.obs_moments is not None:
+            moments = jax.tree.map(lambda x, r=run: x[r], state.obs_moments)
+            obs = normalize(obs, moments.mean, moments.scale())
+        nu_params = jax.tree.map(lambda x, r=run: x[r], state.nu.params)
+        eye = jnp.eye(method.spec.n_actions)
+        nu = np.stack(
+            [
+                np.asarray(
+                    method.nu_values(
+                        nu_params, jnp.concatenate([obs, jnp.broadcast_to(eye[a], (len(obs), len(eye)))], 1)
+                    )
+                )
+                for a in range(len(eye))
+            ],
+            1,
+        )
+        rows = np.arange(len(expert))
+        # nu is low where the expert's pairs lie and high where the actor's do, and the actor moves
+        # towards lower nu: nu points the actor to the expert's action where nu(x, a_E) < nu(x, a)
+        other = nu.copy()
+        other[rows, expert] = np.inf
+        nu_gap = nu[rows, expert] - other.min(-1)  # < 0: nu points to the expert's action
+        p_greedy = probs[rows, greedy]
+        per_run.append(
+            {
+                "accuracy": round(float(1 - wrong.mean()), 3),
+                "errors": int(wrong.sum()),
+                "actor_p_wrong_median_on_errors": round(float(np.median(p_greedy[wrong])), 3),
+                "errors_with_p_wrong_above_0.9": round(float((p_greedy[wrong] > 0.9).mean()), 3),
+                "bc_right_on_those_errors": round(float((bc_probs.argmax(-1) == expert)[wrong].mean()), 3),
+                "bc_p_expert_median_on_those_errors": round(
+                    float(np.median(bc_probs[rows, expert][wrong])), 3
+                ),
+                "nu_points_to_expert_on_errors": round(float((nu_gap[wrong] < 0).mean()), 3),
+                "nu_points_to_expert_where_right": round(float((nu_gap[~wrong] < 0).mean()), 3),
+                "nu_gap_median_on_errors": round(float(np.median(nu_gap[wrong])), 4),
+                "nu_gap_median_where_right": round(float(np.median(nu_gap[~wrong])), 4),
+            }
+        )
+    return {"config": name, "runs": per_run}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated names from CONFIGS")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--suite", default="cartpole")
+    parser.add_argument("--diagnose", metavar="CONFIG", help="where and why a ValueDICE config's errors stay")
     args = parser.parse_args()
+    if args.diagnose:
+        if CONFIGS.get(args.diagnose, ("",))[0] != "valuedice":
+            parser.error(f"--diagnose takes a ValueDICE config from CONFIGS, got {args.diagnose!r}")
+        print(json.dumps(diagnose(args.diagnose, args.runs, args.suite)), flush=True)
+        return
     for name in args.configs.split(","):
         if name not in CONFIGS:
             parser.error(f"unknown config {name!r}; known: {', '.join(CONFIGS)}")

@@ -187,7 +187,7 @@ def test_the_calibration_grid_has_a_table_per_mechanism_and_k():
     assert experiment_suite(shared).suite.spurious_mechanism == "shared"
     assert (
         table_path(Path("out"), shared)
-        == Path("out/table2-calibration/shared-k5/icu-hospitals/results.csv").absolute()
+        == Path("out/table2/calibration/shared-k5/icu-hospitals/results.csv").absolute()
     )
 
 
@@ -205,8 +205,15 @@ def test_suite_options_that_the_grid_sets_itself_are_refused():
         load_grid("table2-paper", suite_options={"hospitals": 3}).check_known()
 
 
+TABLES = {  # every table 2 sits under OUT/table2/
+    "table2": "random-k5/icu-hospitals",
+    "table2-25": "25-actions/random-k5/icu-hospitals",
+    "table2-paper": "paper/icu-hospitals",
+}
+
+
 def write_choice(root, chosen):
-    folder = root / "table2-calibration"
+    folder = root / "table2" / "calibration"
     folder.mkdir(parents=True, exist_ok=True)
     content = {"chosen": chosen, "reason": "synthetic"}
     (folder / "choice.json").write_text(json.dumps(content))
@@ -229,6 +236,8 @@ def test_table2_reads_its_variant_from_the_choice_and_table2_25_adds_the_25_acti
     assert first.table_folder == ("random-k5",) and first.n_spurious == 5 and first.selection is not None
     assert {c.method for c in headline.cells()} >= {"icil", "clinician", "covariates-only", "spurious-only"}
     actions = load_grid("table2-25", results=tmp_path, quick=True).cells()[0]
+    paths = {name: table_path(tmp_path, load_grid(name, results=tmp_path).cells()[0]) for name in TABLES}
+    assert paths == {name: tmp_path / "table2" / path / "results.csv" for name, path in TABLES.items()}
     assert dict(actions.suite_options) == {**options, "train_p": (0.1, 0.2), "action": "full"}
     assert experiment_suite(actions).suite.n_actions == 25
 
@@ -314,7 +323,7 @@ def test_condition_1_is_relative_to_the_clinicians_in_version_2_and_absolute_in_
 
 
 def test_the_committed_calibration_files_are_what_the_rule_writes(tmp_path):
-    committed = Path(__file__).parents[1] / "results" / "table2-calibration"
+    committed = Path(__file__).parents[1] / "results" / "table2" / "calibration"
     for table in committed.glob("*/*/results.csv"):
         target = tmp_path / table.relative_to(committed)
         target.parent.mkdir(parents=True)
@@ -354,7 +363,7 @@ def test_a_tiny_calibration_writes_its_tables_rule_and_choice(tmp_path):
         steps=20,
     )
     (table,) = run_grid(grid, tmp_path)
-    assert table == tmp_path / "table2-calibration" / "shared-k2" / "icu-hospitals" / "results.csv"
+    assert table == tmp_path / "table2" / "calibration" / "shared-k2" / "icu-hospitals" / "results.csv"
     rows = pd.read_csv(table)
     assert (rows["status"] == "ok").all() and set(rows["method"]) == {
         "bc",
@@ -362,7 +371,7 @@ def test_a_tiny_calibration_writes_its_tables_rule_and_choice(tmp_path):
         "spurious-only",
         "clinician",
     }
-    root = tmp_path / "table2-calibration"
+    root = tmp_path / "table2" / "calibration"
     written = write_calibration(root)
     assert {p.name for p in written} == {"calibration.md", "rule.md", "choice.json"}
     assert (

@@ -710,7 +710,7 @@ def reproduce(
     """Run one of the paper's experiments (resumable), then draw its figures and report."""
     from icil.experiments.calibration import CALIBRATION, CHOICE_FILE, read_choice_line, write_calibration
     from icil.experiments.figures import report_directory
-    from icil.experiments.grid import load_grid
+    from icil.experiments.grid import experiment_folder, load_grid
     from icil.experiments.runner import run_grid
     from icil.io import check_output_directory, output_lock, resolve_inside
     from icil.progress import sweep_progress
@@ -767,8 +767,9 @@ def reproduce(
     for table in tables:
         written += report_directory(table.parent)
     if grid.experiment == CALIBRATION:  # the pre-registered choice of table 2's variant
-        written += write_calibration(resolve_inside(out, CALIBRATION))
-        console.print(read_choice_line(resolve_inside(out, CALIBRATION, CHOICE_FILE)), highlight=False)
+        root = resolve_inside(out, *experiment_folder(CALIBRATION))
+        written += write_calibration(root)
+        console.print(read_choice_line(root / CHOICE_FILE), highlight=False)
     console.print("tables: " + ", ".join(str(t) for t in tables))
     console.print("figures and reports: " + ", ".join(str(w) for w in written))
 

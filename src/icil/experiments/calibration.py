@@ -259,7 +259,7 @@ def _fmt(value: float) -> str:
 
 
 def load_calibration(root: Path) -> tuple[pd.DataFrame, dict[str, Variant]]:
-    """Every variant table under ``root`` (``OUT/table2-calibration``: ``<variant>-k<k>/<suite>/``),
+    """Every variant table under ``root`` (``OUT/table2/calibration``: ``<variant>-k<k>/<suite>/``),
     as one frame with ``variant`` and ``role`` columns, and each variant's description (from the
     ``configs.json`` beside its table)."""
     from icil.envs.clinical import get_clinical_suite

@@ -56,6 +56,20 @@ EXPERIMENTS = (
     "table2-25",
     "table2-calibration",
 )
+EXPERIMENT_FOLDERS = {
+    "table2-calibration": ("table2", "calibration"),
+    "table2-paper": ("table2", "paper"),
+    "table2-25": ("table2", "25-actions"),
+}
+"""Where an experiment's tables sit inside the results root when not in a folder of its own name:
+every table of table 2 (calibration, headline, paper reading, 25 actions) is under ``table2/``."""
+
+
+def experiment_folder(experiment: str) -> tuple[str, ...]:
+    """The folders of ``experiment``'s tables inside the results root."""
+    return EXPERIMENT_FOLDERS.get(experiment, (experiment,))
+
+
 SUITE_GRIDS = ("figure3-beamrider",)
 """Built-in grids reached through an experiment's ``[suite_grids]`` (``figure3 --suite beamrider``)."""
 DEFAULT_SPACES = "figure3-selected"
@@ -413,7 +427,7 @@ def _check_field(name: str, value: Any, where: str) -> None:
     elif name == "variant_from":
         if not isinstance(value, str) or not value:
             raise IcilError(
-                f'{where} must be a path inside the results root, e.g. "table2-calibration/choice.json"'
+                f'{where} must be a path inside the results root, e.g. "table2/calibration/choice.json"'
             )
     elif name == "method_overrides":
         if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):

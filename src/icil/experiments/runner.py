@@ -32,7 +32,7 @@ import pandas as pd
 import icil
 from icil.errors import IcilError
 from icil.experiments.curves import CURVES_FOLDER, SEARCH_FILE, write_curves_csv
-from icil.experiments.grid import Cell, Grid
+from icil.experiments.grid import Cell, Grid, experiment_folder
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
 from icil.experiments.suites import experiment_suite
 from icil.io import atomic_write, file_lock, output_lock, resolve_inside, write_csv
@@ -245,8 +245,11 @@ def _read_configs(path: Path) -> dict[str, Any]:
 
 
 def table_path(out: Path, cell: Cell) -> Path:
-    """``OUT/<experiment>/[<variant>-k<k>/]<suite>/results.csv``: a grid variant's table is its own."""
-    return resolve_inside(out, cell.experiment, *cell.table_folder, cell.suite, "results.csv")
+    """``OUT/<experiment folder>/[<variant>-k<k>/]<suite>/results.csv``: a grid variant's table is
+    its own; the experiment's folder is its name, or ``EXPERIMENT_FOLDERS``' (table 2's)."""
+    return resolve_inside(
+        out, *experiment_folder(cell.experiment), *cell.table_folder, cell.suite, "results.csv"
+    )
 
 
 CellHook = Callable[[Cell, list[dict[str, Any]], int, int], None]
