@@ -19,6 +19,7 @@ way and the actor does not follow) or not (nu does not discriminate).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 
@@ -89,7 +90,15 @@ def diagnose(name: str, runs: int, suite_name: str) -> dict:
     suite = get_suite(suite_name)
     datasets = [demonstrations(suite, 20, run) for run in range(runs)]
     method = build_method(method_name, DataSpec.of(datasets[0]), config)
-    state = fit(method, datasets, seeds=list(range(runs))).state
+    greedy_per_chunk = []  # (runs, states) of greedy actions after each chunk of 1000 updates
+
+    def record(phase, step, states):
+        chunk = from_fit(method, states, tuple(range(runs)), {})
+        greedy_per_chunk.append(
+            [np.asarray(chunk.logits(d.obs)[r].argmax(-1)) for r, d in enumerate(datasets)]
+        )
+
+    state = fit(method, datasets, seeds=list(range(runs)), on_state=record).state
     bc = build_method("bc", DataSpec.of(datasets[0]), {})
     bc_policy = from_fit(bc, fit(bc, datasets, seeds=list(range(runs))).state, tuple(range(runs)), {})
     policy = from_fit(method, state, tuple(range(runs)), {})
@@ -123,9 +132,22 @@ def diagnose(name: str, runs: int, suite_name: str) -> dict:
         other[rows, expert] = np.inf
         nu_gap = nu[rows, expert] - other.min(-1)  # < 0: nu points to the expert's action
         p_greedy = probs[rows, greedy]
+        chunks = np.stack([c[run] for c in greedy_per_chunk])  # (chunks, states)
+        errors_per_chunk = chunks != expert
+        late = errors_per_chunk[len(chunks) // 2 :]  # the second half of training
+        kept = [
+            (a & b).sum() / max((a | b).sum(), 1) for a, b in itertools.pairwise(late)
+        ]  # Jaccard overlap of the error sets of consecutive chunks
+        vote = np.stack(
+            [(chunks[len(chunks) // 2 :] == a).sum(0) for a in range(method.spec.n_actions)]
+        ).argmax(0)
         per_run.append(
             {
                 "accuracy": round(float(1 - wrong.mean()), 3),
+                "accuracy_per_chunk": np.round(1 - errors_per_chunk.mean(1), 3).tolist(),
+                "error_set_overlap_of_consecutive_late_chunks": round(float(np.mean(kept)), 3),
+                "ever_wrong_in_late_chunks": round(float(late.any(0).mean()), 3),
+                "accuracy_of_majority_vote_over_late_chunks": round(float((vote == expert).mean()), 3),
                 "errors": int(wrong.sum()),
                 "actor_p_wrong_median_on_errors": round(float(np.median(p_greedy[wrong])), 3),
                 "errors_with_p_wrong_above_0.9": round(float((p_greedy[wrong] > 0.9).mean()), 3),
