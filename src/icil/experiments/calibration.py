@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -383,7 +384,7 @@ def calibration_table(frame: pd.DataFrame, variants: dict[str, Variant]) -> list
 
 
 def rule_report(
-    choice: Choice, rule: VariantRule = RULE, earlier: list[tuple[VariantRule, Choice]] = ()
+    choice: Choice, rule: VariantRule = RULE, earlier: Sequence[tuple[VariantRule, Choice]] = ()
 ) -> list[str]:
     """``rule.md``: the pre-registered rule, each variant's conditions and the choice, then each
     earlier version of the rule with its outcome and why it was amended."""
