@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -837,7 +838,16 @@ def demo(
     run_demo(out, n_traj=n_traj, seeds=seeds, episodes=episodes, steps=steps, console=console)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that a sweep's clean-up (its worker processes, its lock) runs."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         app()
     except IcilError as error:
@@ -846,9 +856,10 @@ def main() -> None:
     except OSError as error:  # a file system refusal (permissions, disk full): one line, not a traceback
         err_console.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except KeyboardInterrupt:
-        err_console.print("interrupted")
-        sys.exit(130)
+    except KeyboardInterrupt as interruption:
+        terminated = isinstance(interruption, Terminated)
+        err_console.print("terminated" if terminated else "interrupted")
+        sys.exit(128 + (signal.SIGTERM if terminated else signal.SIGINT))
 
 
 if __name__ == "__main__":

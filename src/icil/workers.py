@@ -1,6 +1,6 @@
 """Worker processes that icil starts for itself: environment stepping and experiment cells.
 
-A worker is ``python -m MODULE FD``, talking to its parent over a socket, rather than a
+A worker is ``python -m MODULE FD PARENT_PID``, talking to its parent over a socket, rather than a
 multiprocessing child, so that starting one never re-runs the caller's ``__main__`` (a user's
 script without a main guard, say) and never forks a process that holds JAX's threads. Messages
 are pickled: both ends are icil's own processes, nothing read from a file or the network.
@@ -13,6 +13,8 @@ import os
 import socket
 import subprocess
 import sys
+import threading
+import time
 import warnings
 from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection
@@ -43,7 +45,7 @@ class WorkerProcess:
             # JAX warns on any fork; this one is followed at once by exec, so no thread state is shared.
             warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
             self.process = subprocess.Popen(
-                [sys.executable, "-m", module, str(theirs.fileno())],
+                [sys.executable, "-m", module, str(theirs.fileno()), str(os.getpid())],
                 pass_fds=(theirs.fileno(),),
                 env={**os.environ, **(environment or {})},
             )
@@ -85,9 +87,25 @@ class WorkerProcess:
             self.process.wait()
 
 
+PARENT_POLL_S = 1.0
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    """End this worker once its parent is gone, even in the middle of a message.
+
+    A parent killed without running its clean-up (SIGKILL, or SIGTERM outside the CLI) cannot
+    stop a worker that is busy with a cell; without this it would run for another hour.
+    """
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    os._exit(1)
+
+
 def serve(handle: Callable[[Any], Any]) -> None:
     """A worker's main loop: answer each message with ``handle(message)`` until ``STOP``."""
     connection = Connection(int(sys.argv[1]))
+    # the parent's pid from the parent itself: it may already be gone by the time this line runs
+    threading.Thread(target=_exit_when_orphaned, args=(int(sys.argv[2]),), daemon=True).start()
     while True:
         try:
             message = connection.recv()

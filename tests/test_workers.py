@@ -1,0 +1,87 @@
+"""Worker processes end with the process that started them, however it ends."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from grids import tiny_grid_toml
+
+PARENT = """
+import sys, time
+from icil.workers import WorkerProcess
+worker = WorkerProcess("busy_worker")
+worker.send("work")  # the worker is now busy for ten minutes
+print(worker.process.pid, flush=True)
+time.sleep(600)
+"""
+
+BUSY_WORKER = """
+import time
+from icil.workers import serve
+serve(lambda message: time.sleep(600))
+"""
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie has ended; only its parent's wait is missing
+    status = Path(f"/proc/{pid}/status")
+    return not (status.exists() and "\nState:\tZ" in status.read_text())
+
+
+def wait_until_gone(pids: list[int], seconds: float) -> list[int]:
+    deadline = time.time() + seconds
+    while time.time() < deadline and any(alive(p) for p in pids):
+        time.sleep(0.2)
+    return [p for p in pids if alive(p)]
+
+
+def test_a_busy_worker_ends_when_its_parent_is_killed(tmp_path):
+    (tmp_path / "busy_worker.py").write_text(BUSY_WORKER)
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    parent = subprocess.Popen([sys.executable, "-c", PARENT], env=environment, stdout=subprocess.PIPE, text=True)
+    worker_pid = int(parent.stdout.readline())
+    assert alive(worker_pid)
+    parent.send_signal(signal.SIGKILL)  # no clean-up runs in the parent
+    parent.wait()
+    assert wait_until_gone([worker_pid], 10) == []
+
+
+def children_of(pid: int) -> list[int]:
+    tasks = Path(f"/proc/{pid}/task")
+    found = []
+    for task in tasks.iterdir():
+        children = task / "children"
+        if children.exists():
+            found += [int(p) for p in children.read_text().split()]
+    return found
+
+
+def test_sigterm_to_a_sweep_ends_its_cell_workers(tmp_path):
+    grid_file = tmp_path / "tiny.toml"
+    # cells long enough that the workers are busy when the signal comes
+    grid_file.write_text(tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["test"], steps=1_000_000))
+    command = [sys.executable, "-m", "icil.cli", "reproduce", "figure3", "--grid-file", str(grid_file)]
+    sweep = subprocess.Popen(
+        [*command, "--out", str(tmp_path / "out"), "--jobs", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    workers: list[int] = []
+    while len(workers) < 2 and time.time() < deadline:
+        time.sleep(0.5)
+        workers = children_of(sweep.pid)
+    assert len(workers) == 2, "the sweep never started its two workers"
+    time.sleep(3)  # the workers are inside their first cell
+    sweep.send_signal(signal.SIGTERM)
+    _, error = sweep.communicate(timeout=60)
+    assert sweep.returncode != 0
+    assert wait_until_gone(workers, 5) == [], error
