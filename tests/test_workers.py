@@ -45,7 +45,9 @@ def wait_until_gone(pids: list[int], seconds: float) -> list[int]:
 def test_a_busy_worker_ends_when_its_parent_is_killed(tmp_path):
     (tmp_path / "busy_worker.py").write_text(BUSY_WORKER)
     environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
-    parent = subprocess.Popen([sys.executable, "-c", PARENT], env=environment, stdout=subprocess.PIPE, text=True)
+    parent = subprocess.Popen(
+        [sys.executable, "-c", PARENT], env=environment, stdout=subprocess.PIPE, text=True
+    )
     worker_pid = int(parent.stdout.readline())
     assert alive(worker_pid)
     parent.send_signal(signal.SIGKILL)  # no clean-up runs in the parent
@@ -66,7 +68,9 @@ def children_of(pid: int) -> list[int]:
 def test_sigterm_to_a_sweep_ends_its_cell_workers(tmp_path):
     grid_file = tmp_path / "tiny.toml"
     # cells long enough that the workers are busy when the signal comes
-    grid_file.write_text(tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["test"], steps=1_000_000))
+    grid_file.write_text(
+        tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["test"], steps=1_000_000)
+    )
     command = [sys.executable, "-m", "icil.cli", "reproduce", "figure3", "--grid-file", str(grid_file)]
     sweep = subprocess.Popen(
         [*command, "--out", str(tmp_path / "out"), "--jobs", "2"],
