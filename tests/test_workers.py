@@ -89,3 +89,38 @@ def test_sigterm_to_a_sweep_ends_its_cell_workers(tmp_path):
     _, error = sweep.communicate(timeout=60)
     assert sweep.returncode != 0
     assert wait_until_gone(workers, 5) == [], error
+
+
+AFFINITY_WORKER = """
+import os
+from icil.workers import serve
+serve(lambda message: sorted(os.sched_getaffinity(0)))
+"""
+
+
+def test_workers_are_dealt_disjoint_cpus_and_pinned_to_them(tmp_path, monkeypatch):
+    from icil.workers import WorkerProcess, cpu_shares
+
+    cpus = sorted(os.sched_getaffinity(0))
+    shares = cpu_shares(len(cpus))
+    assert sorted(cpu for share in shares for cpu in share) == cpus  # disjoint, and every CPU used
+    assert cpu_shares(1) == [cpus]
+    assert [len(share) for share in cpu_shares(2 * len(cpus))] == [1] * (2 * len(cpus))
+
+    (tmp_path / "affinity_worker.py").write_text(AFFINITY_WORKER)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), *sys.path]))
+    for share in shares:
+        worker = WorkerProcess("affinity_worker", {"ICIL_CPUS": ",".join(map(str, share))})
+        try:
+            worker.send("cpus?")
+            assert worker.recv() == share
+        finally:
+            worker.stop()
+
+
+def test_a_bad_cpu_list_is_refused_by_name():
+    environment = {**os.environ, "ICIL_CPUS": "0,x"}
+    result = subprocess.run(
+        [sys.executable, "-c", "import icil"], env=environment, capture_output=True, text=True
+    )
+    assert result.returncode != 0 and "ICIL_CPUS must list CPU ids" in result.stderr

@@ -17,8 +17,9 @@ def _ask_for_cpu_devices() -> None:
     without it, a device count already in ``XLA_FLAGS`` wins. Takes effect only if jax has not
     initialised its backend yet. The numbers icil computes do not depend on the device count.
     """
-    from icil.workers import available_cores  # imports neither numpy nor jax
+    from icil.workers import available_cores, pin_to_cpus  # imports neither numpy nor jax
 
+    pin_to_cpus()
     flags = os.environ.get("XLA_FLAGS", "")
     if "ICIL_CORES" not in os.environ and "xla_force_host_platform_device_count" in flags:
         return

@@ -36,7 +36,7 @@ from icil.experiments.grid import Cell, Grid, experiment_folder
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
 from icil.experiments.suites import experiment_suite
 from icil.io import atomic_write, file_lock, output_lock, resolve_inside, write_csv
-from icil.workers import WorkerProcess, available_cores
+from icil.workers import WorkerProcess, available_cores, cpu_shares
 
 
 @functools.lru_cache(maxsize=1)
@@ -344,8 +344,11 @@ def _run_local(cells: Sequence[Cell], jobs: int) -> Iterator[tuple[Cell, CellOut
         for cell in cells:
             yield cell, run_cell(cell)
         return
-    share = {"ICIL_CORES": str(max(1, available_cores() // jobs))}
-    workers = [WorkerProcess(CELL_WORKER, share) for _ in range(min(jobs, len(cells)))]
+    cores = str(max(1, available_cores() // jobs))
+    workers = [
+        WorkerProcess(CELL_WORKER, {"ICIL_CORES": cores, "ICIL_CPUS": ",".join(map(str, cpus))})
+        for cpus in cpu_shares(jobs)[: len(cells)]
+    ]
     try:
         queue = list(reversed(cells))
         busy: dict[WorkerProcess, Cell] = {}
