@@ -43,6 +43,8 @@ CONFIGS: dict[str, tuple[str, dict]] = {
     "norm actor 1e-4 30k updates": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "steps": 30_000}),
     "norm actor 1e-4 100k updates": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "steps": 100_000}),
     "norm 100k updates": ("valuedice", {**NORM, "steps": 100_000}),
+    "norm batch 256": ("valuedice", {**NORM, "batch_size": 256}),
+    "norm actor 1e-4 batch 256": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "batch_size": 256}),
     "norm actor 1e-4 nu 1e-4": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "learning_rate": 1e-4}),
     "norm actor 1e-4 width 256": (
         "valuedice",
