@@ -87,7 +87,7 @@ def test_sigterm_to_a_sweep_ends_its_cell_workers(tmp_path):
     time.sleep(3)  # the workers are inside their first cell
     sweep.send_signal(signal.SIGTERM)
     _, error = sweep.communicate(timeout=60)
-    assert sweep.returncode != 0
+    assert sweep.returncode == 128 + signal.SIGTERM and "terminated" in error
     assert wait_until_gone(workers, 5) == [], error
 
 

@@ -838,16 +838,15 @@ def demo(
     run_demo(out, n_traj=n_traj, seeds=seeds, episodes=episodes, steps=steps, console=console)
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C so that a sweep's clean-up (its worker processes, its lock) runs."""
-
-
-def _raise_terminated(signum: int, frame: object) -> None:
-    raise Terminated
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    """SIGTERM ends icil as an exception would, so that a sweep's clean-up (its worker processes,
+    its lock) runs; the default action would end the process without it."""
+    err_console.print("terminated")
+    raise SystemExit(128 + signum)
 
 
 def main() -> None:
-    signal.signal(signal.SIGTERM, _raise_terminated)
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         app()
     except IcilError as error:
@@ -856,10 +855,9 @@ def main() -> None:
     except OSError as error:  # a file system refusal (permissions, disk full): one line, not a traceback
         err_console.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except KeyboardInterrupt as interruption:
-        terminated = isinstance(interruption, Terminated)
-        err_console.print("terminated" if terminated else "interrupted")
-        sys.exit(128 + (signal.SIGTERM if terminated else signal.SIGINT))
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        sys.exit(130)
 
 
 if __name__ == "__main__":

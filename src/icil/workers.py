@@ -104,13 +104,15 @@ class WorkerProcess:
             f"{f' with exit code {code}' if code is not None else ''} ({type(error).__name__})"
         )
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 10) -> None:
+        """Ask the worker to finish and wait ``timeout`` seconds for it; kill it after that
+        (``timeout=0``: at once, for a worker whose answer is no longer wanted)."""
         with contextlib.suppress(OSError):
             self.connection.send(STOP)
         with contextlib.suppress(OSError):
             self.connection.close()
         try:
-            self.process.wait(timeout=10)
+            self.process.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.process.kill()
             self.process.wait()

@@ -349,9 +349,9 @@ def _run_local(cells: Sequence[Cell], jobs: int) -> Iterator[tuple[Cell, CellOut
         WorkerProcess(CELL_WORKER, {"ICIL_CORES": cores, "ICIL_CPUS": ",".join(map(str, cpus))})
         for cpus in cpu_shares(jobs)[: len(cells)]
     ]
+    busy: dict[WorkerProcess, Cell] = {}
     try:
         queue = list(reversed(cells))
-        busy: dict[WorkerProcess, Cell] = {}
         for worker in workers:
             busy[worker] = queue.pop()
             worker.send(busy[worker])
@@ -363,8 +363,8 @@ def _run_local(cells: Sequence[Cell], jobs: int) -> Iterator[tuple[Cell, CellOut
                     busy[worker] = queue.pop()
                     worker.send(busy[worker])
     finally:
-        for worker in workers:
-            worker.stop()
+        for worker in workers:  # a worker still busy here was interrupted: its cell is not wanted
+            worker.stop(timeout=0 if worker in busy else 10)
 
 
 def _run_ray(cells: Sequence[Cell], address: str | None) -> Iterator[tuple[Cell, CellOutput]]:
