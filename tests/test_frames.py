@@ -12,8 +12,9 @@ import pytest
 
 pytest.importorskip("ale_py")
 
-from icil.algorithms import build_method
+from icil.algorithms import METHODS, build_method
 from icil.algorithms.base import DataSpec, fit, sample_batch, stack_runs
+from icil.algorithms.bc import BC
 from icil.collect_frames import collect_frame_demonstrations
 from icil.envs.rotated import AtariSettings
 from icil.errors import IcilError
@@ -121,8 +122,6 @@ def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
     assert actions.shape == (2, 10) and np.array_equal(actions, policy.act(demos.obs[:10]))
     with pytest.raises(IcilError, match="uint8 frame stacks"):
         loaded.act(demos.obs[:10].astype(np.float32))
-    with pytest.raises(IcilError, match="does not run on frame stacks"):
-        build_method("valuedice", spec, {})
 
 
 def test_rcal_on_frames_takes_a_few_updates(demos):
@@ -182,6 +181,37 @@ def test_edm_on_frames_samples_in_pixel_space(demos):
     assert buffer.shape == (32, 4, 84, 84) and np.isfinite(buffer).all()
     assert buffer.min() > -0.1 and buffer.max() < 1.1  # chains start in U(0, 1), the scaled pixels' range
     assert np.isfinite(result.history[-1]["loss"]).all()
+
+
+@pytest.mark.parametrize("name", ["valuedice", "valuedice-irm"])
+def test_valuedice_on_frames_takes_a_few_updates(demos, name):
+    spec = DataSpec.of(demos)
+    with pytest.raises(IcilError, match="normalize_states is for vector states"):
+        build_method(name, spec, {"normalize_states": True})
+    method = build_method(name, spec, {"steps": 3, "batch_size": 8})
+    result = fit(method, [demos], seeds=[0], chunk_steps=3)
+    last = result.history[-1]
+    assert all(np.isfinite(last[key]).all() for key in ("loss", "actor_loss", "gradient_penalty"))
+    assert last["gradient_penalty"][0] > 0  # the penalty sees the pixels' gradient, not a constant
+    logits = Policy(method, jax.vmap(method.policy_params)(result.state), (0,)).logits(demos.obs[:5])
+    assert logits.shape == (1, 5, 9)
+
+
+def test_the_gradient_penalty_on_frames_is_the_one_on_the_flattened_inputs():
+    from icil.algorithms.valuedice import gradient_penalty
+
+    rng = np.random.default_rng(0)
+    pixels, actions = rng.random((6, 4, 84, 84), np.float32), rng.random((6, 9), np.float32)
+    weights = rng.normal(size=4 * 84 * 84 + 9).astype(np.float32) / 100
+
+    def on_vectors(z):
+        return jax.numpy.tanh(z) @ weights
+
+    flat = np.concatenate([pixels.reshape(6, -1), actions], axis=1)
+    pair = gradient_penalty(
+        lambda p: on_vectors(jax.numpy.concatenate([p[0].reshape(6, -1), p[1]], 1)), (pixels, actions)
+    )
+    np.testing.assert_allclose(pair, gradient_penalty(on_vectors, flat), rtol=1e-5)
 
 
 def test_patch_transposed_conv_is_the_transposed_convolution():
@@ -262,7 +292,14 @@ max_steps = 40
 """
 
 
-def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp_path):
+class VectorOnlyBC(BC):
+    """A method added for vector observations only (``runs_on_frames`` False)."""
+
+    name = "bc-vectors"
+    runs_on_frames = False
+
+
+def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp_path, monkeypatch):
     from icil.experiments.figures import report_directory
     from icil.experiments.grid import load_grid
     from icil.experiments.runner import run_grid
@@ -283,9 +320,13 @@ def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp
     assert rows["action_match"].between(0, 1).all()
     assert (table.parent / "figure3_beamrider.png") in report_directory(tmp_path / "results")
 
-    on_vectors_only = load_grid("figure3", file=grid_file, methods=["valuedice"])
-    with pytest.raises(IcilError, match="valuedice does not run on frame stacks"):
+    # every shipped method runs on frames; one added for vectors only is refused by name
+    monkeypatch.setitem(METHODS, "bc-vectors", f"{__name__}:VectorOnlyBC")
+    on_vectors_only = load_grid("figure3", file=grid_file, methods=["bc-vectors"])
+    with pytest.raises(IcilError, match="bc-vectors does not run on frame stacks"):
         on_vectors_only.check_known()
+    with pytest.raises(IcilError, match="bc-vectors does not run on frame stacks"):
+        VectorOnlyBC(VectorOnlyBC.Config(), DataSpec(4 * 84 * 84, 9, ("train0",), (4, 84, 84)))
     with pytest.raises(IcilError, match="give them to --suite alone"):
         load_grid("figure3", suites=["beamrider", "cartpole"])
     quick = load_grid("figure3", suites=["beamrider"], quick=True)

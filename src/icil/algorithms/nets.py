@@ -41,15 +41,20 @@ class FrameCNN(nn.Module):
     out_size: int
     filters: Sequence[int] = (32, 64, 64)
     hidden: int = 64
+    use_output_bias: bool = True
 
     @nn.compact
-    def __call__(self, frames: jax.Array) -> jax.Array:
+    def __call__(self, frames: jax.Array, extra: jax.Array | None = None) -> jax.Array:
+        """``extra`` ``(n, k)`` (ValueDICE's action) joins the convolutions' features before the dense layer."""
         x = frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames
         x = jnp.transpose(x, (0, 2, 3, 1))
         for filters, kernel, stride in zip(self.filters, (8, 4, 3), (4, 2, 1), strict=True):
             x = nn.relu(nn.Conv(filters, (kernel, kernel), (stride, stride), padding="VALID")(x))
-        x = nn.relu(nn.Dense(self.hidden)(x.reshape(x.shape[0], -1)))
-        return nn.Dense(self.out_size)(x)
+        x = x.reshape(x.shape[0], -1)
+        if extra is not None:
+            x = jnp.concatenate([x, extra], axis=-1)
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        return nn.Dense(self.out_size, use_bias=self.use_output_bias)(x)
 
 
 class PatchTransposedConv(nn.Module):

@@ -66,6 +66,7 @@ import optax
 from icil.algorithms import irm
 from icil.algorithms.base import Batch, MethodConfig, Metrics, Params, Phase
 from icil.algorithms.gumbel import straight_through_gumbel_softmax
+from icil.algorithms.nets import FrameCNN
 from icil.algorithms.train_state import ImitationRisk, NetworkPolicy, ScaledRisk, TrainState
 from icil.errors import IcilError
 
@@ -193,14 +194,22 @@ def dice_objective(d: jax.Array, nu_initial: jax.Array, gamma: float) -> jax.Arr
     return log_mean_exp(d) - linear_term(nu_initial, gamma)
 
 
-def gradient_penalty(nu_fn: Callable[[jax.Array], jax.Array], points: jax.Array) -> jax.Array:
-    """GP = mean_z (|| grad_z nu(z) + eps || - 1)^2 over the interpolated points ``(n, d)``.
+def gradient_penalty(nu_fn: Callable[[Any], jax.Array], points: Any) -> jax.Array:
+    """GP = mean_z (|| grad_z nu(z) + eps || - 1)^2 over the interpolated points.
 
-    ``nu_fn`` maps points to ``(n,)``; the rows are independent, so the gradient of the sum is
-    the per-row gradient. It is differentiated again w.r.t. nu's parameters by the caller.
+    ``points`` are ``(n, d)`` vectors [x, a], or on frames the pair (pixel stacks, actions), whose
+    row gradient is the concatenation of both parts'. ``nu_fn`` maps points to ``(n,)``; the rows
+    are independent, so the gradient of the sum is the per-row gradient. It is differentiated
+    again w.r.t. nu's parameters by the caller.
     """
-    grads = jax.grad(lambda z: nu_fn(z).sum())(points) + EPS
-    return ((jnp.linalg.norm(grads, axis=-1) - 1.0) ** 2).mean()
+    grads = jax.tree.map(lambda g: g + EPS, jax.grad(lambda z: nu_fn(z).sum())(points))
+    if isinstance(grads, jax.Array):
+        norms = jnp.linalg.norm(grads, axis=-1)
+    else:
+        norms = jnp.sqrt(
+            sum(jnp.sum(g.reshape(g.shape[0], -1) ** 2, axis=-1) for g in jax.tree.leaves(grads))
+        )
+    return ((norms - 1.0) ** 2).mean()
 
 
 @jax.custom_vjp
@@ -228,12 +237,30 @@ _off_diagonal_gram_energy.defvjp(_off_diagonal_gram_energy_fwd, _off_diagonal_gr
 
 
 def orthogonal_regularization(params: Params, coefficient: float) -> jax.Array:
-    """OrthReg = c * sum over Dense kernels K [in, out] of sum_{i != j} [(K^T K)_ij]^2 (Keras version)."""
+    """OrthReg = c * sum over Dense kernels K [in, out] of sum_{i != j} [(K^T K)_ij]^2 (Keras version).
+
+    Dense layers only, as the official code regularises its Dense layers: on frames the CNN's
+    convolution kernels (4-D) are left out.
+    """
     total = jnp.zeros(())
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
-        if getattr(path[-1], "key", None) == "kernel":
+        if getattr(path[-1], "key", None) == "kernel" and leaf.ndim == 2:
             total = total + _off_diagonal_gram_energy(leaf)
     return coefficient * total
+
+
+def stack_rows(*parts: Any) -> Any:
+    """Row blocks of nu inputs (arrays, or on frames (pixels, actions) pairs) one after another."""
+    return jax.tree.map(lambda *blocks: jnp.concatenate(blocks), *parts)
+
+
+def mix_rows(u: jax.Array, ours: Any, theirs: Any) -> Any:
+    """u * ours + (1 - u) * theirs per row, ``u`` ``(n, 1)`` broadcast over each part's shape."""
+    return jax.tree.map(lambda p, q: _rows(u, p) * p + (1 - _rows(u, p)) * q, ours, theirs)
+
+
+def _rows(u: jax.Array, like: jax.Array) -> jax.Array:
+    return u.reshape((u.shape[0],) + (1,) * (like.ndim - 1))
 
 
 def split_expert_batches(batch: Batch) -> tuple[Batch, Batch]:
@@ -249,17 +276,35 @@ def split_expert_batches(batch: Batch) -> tuple[Batch, Batch]:
 
 
 class ValueDICE(NetworkPolicy):
-    """ValueDICE; its policy network is the actor g_phi."""
+    """ValueDICE; its policy network is the actor g_phi.
+
+    On frames (appendix E) the actor is the CNN and nu is the same CNN with the action joining the
+    convolutions' features before its dense layer, nu(x, a) = w . relu(W [conv(x), a] + b); the
+    gradient penalty interpolates the stacks as pixels scaled to [0, 1] and the one-hot actions,
+    and its norm is over both. The CNNs keep Flax's LeCun initialisation (the orthogonal one is
+    the official code's for its Dense layers), and the orthogonal regulariser reaches the
+    actor's Dense layers only.
+    """
 
     name = "valuedice"
     Config = ValueDICEConfig
+    runs_on_frames = True
 
     def __init__(self, config: ValueDICEConfig, spec) -> None:
         super().__init__(config, spec)
-        self.nu = OrthogonalMLP(config.hidden_sizes, 1, use_output_bias=False)
+        if spec.is_frames and config.normalize_states:
+            raise IcilError(
+                f"{self.name}: normalize_states is for vector states; frames are scaled pixels already"
+            )
+        if spec.is_frames:
+            self.nu = FrameCNN(1, use_output_bias=False)
+        else:
+            self.nu = OrthogonalMLP(config.hidden_sizes, 1, use_output_bias=False)
         self.nu_optimizer = optax.adam(config.learning_rate, eps=config.adam_eps)
 
-    def build_policy_network(self) -> OrthogonalMLP:
+    def build_policy_network(self) -> nn.Module:
+        if self.spec.is_frames:
+            return FrameCNN(self.spec.n_actions)
         return OrthogonalMLP(self.config.hidden_sizes, self.spec.n_actions)
 
     def build_optimizer(self) -> optax.GradientTransformation:
@@ -267,7 +312,7 @@ class ValueDICE(NetworkPolicy):
 
     def init(self, key: jax.Array) -> ValueDICEState:
         actor_key, nu_key = jax.random.split(key)
-        nu_params = self.nu.init(nu_key, jnp.zeros((1, self.spec.obs_dim + self.spec.n_actions)))
+        nu_params = self.nu_params_init(nu_key)
         moments = ObsMoments.empty(self.spec.obs_dim) if self.config.normalize_states else None
         return ValueDICEState(
             self.init_policy(actor_key), TrainState.create(self.nu_optimizer, nu_params), moments
@@ -276,7 +321,22 @@ class ValueDICE(NetworkPolicy):
     def phases(self) -> Sequence[Phase]:
         return [Phase("policy", self.config.steps, self.update, 2 * self.config.batch_size)]
 
-    def nu_values(self, nu_params: Params, inputs: jax.Array) -> jax.Array:
+    def nu_params_init(self, key: jax.Array) -> Params:
+        no_action = jnp.zeros((1, self.spec.n_actions))
+        if self.spec.is_frames:
+            return self.nu.init(key, self.spec.example_input(), no_action)
+        return self.nu.init(key, jnp.zeros((1, self.spec.obs_dim + self.spec.n_actions)))
+
+    def nu_input(self, obs: jax.Array, actions: jax.Array) -> Any:
+        """nu's input for states ``obs`` and one-hot ``actions``: [x, a], or on frames the pair
+        (stacks as pixels scaled to [0, 1], a), so that the penalty can interpolate the pixels."""
+        if self.spec.is_frames:
+            return (obs.astype(jnp.float32) / 255.0, actions)
+        return jnp.concatenate([obs, actions], axis=1)
+
+    def nu_values(self, nu_params: Params, inputs: Any) -> jax.Array:
+        if self.spec.is_frames:
+            return self.nu.apply(nu_params, *inputs)[:, 0]
         return self.nu.apply(nu_params, inputs)[:, 0]
 
     def sample(self, key: jax.Array, logits: jax.Array) -> jax.Array:
@@ -300,12 +360,10 @@ class ValueDICE(NetworkPolicy):
         next_actions = self.sample(keys[0], scale * logits[:n])
         initial_actions = self.sample(keys[1], scale * logits[n:])
         expert_actions = jax.nn.one_hot(expert.actions, self.spec.n_actions)
-        inputs = jnp.concatenate(
-            [
-                jnp.concatenate([expert.obs, expert_actions], axis=1),
-                jnp.concatenate([expert.next_obs, next_actions], axis=1),
-                jnp.concatenate([expert.obs, initial_actions], axis=1),
-            ]
+        inputs = stack_rows(
+            self.nu_input(expert.obs, expert_actions),
+            self.nu_input(expert.next_obs, next_actions),
+            self.nu_input(expert.obs, initial_actions),
         )
         nu = self.nu_values(nu_params, inputs)
         d = bellman_residual(nu[:n], nu[n : 2 * n], expert.terminated, self.config.gamma)
@@ -318,19 +376,21 @@ class ValueDICE(NetworkPolicy):
         replay: Batch,
         next_actions: jax.Array,
         key: jax.Array,
-    ) -> jax.Array:
+    ) -> Any:
         """The GP's 2B interpolated points, [x, a] and [x', a'] mixed with the second batch's."""
         sample_key, mix_key = jax.random.split(key)
         replay_next = self.sample(sample_key, self.policy_network.apply(actor_params, replay.next_obs))
         one_hot = lambda a: jax.nn.one_hot(a, self.spec.n_actions)  # noqa: E731
         u = jax.random.uniform(mix_key, (len(expert.obs), 1))
-        here = u * jnp.concatenate([expert.obs, one_hot(expert.actions)], 1) + (1 - u) * jnp.concatenate(
-            [replay.obs, one_hot(replay.actions)], 1
+        here = mix_rows(
+            u,
+            self.nu_input(expert.obs, one_hot(expert.actions)),
+            self.nu_input(replay.obs, one_hot(replay.actions)),
         )
-        there = u * jnp.concatenate([expert.next_obs, next_actions], 1) + (1 - u) * jnp.concatenate(
-            [replay.next_obs, replay_next], 1
+        there = mix_rows(
+            u, self.nu_input(expert.next_obs, next_actions), self.nu_input(replay.next_obs, replay_next)
         )
-        return jnp.concatenate([here, there])
+        return stack_rows(here, there)
 
     def losses(
         self,
