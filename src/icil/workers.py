@@ -39,8 +39,9 @@ def cpu_shares(jobs: int) -> list[list[int]]:
     """The CPUs each of ``jobs`` workers is pinned to: this process's CPUs dealt out in equal,
     disjoint blocks (when there are fewer CPUs than jobs, the workers share them in turn).
 
-    Pinned, two cells on two cores run about 20% faster than when the scheduler moves their
-    threads between the cores (EDM, 10 runs, 1 device each, this project's 2-core machine).
+    Pinned, two cells on two cores train faster than when the scheduler moves their threads
+    between the cores, with the same numbers (10-run CartPole cells on this project's 2-core
+    machine: EDM 19% faster, ICIL 9%).
     """
     cpus = sorted(os.sched_getaffinity(0))
     share = max(1, len(cpus) // jobs)
