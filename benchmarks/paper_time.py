@@ -27,6 +27,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from icil.io import atomic_write
+
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_HOURS = 3.0
 
@@ -146,9 +148,7 @@ def main() -> None:
         times[name] = run_command(name, args.out, args.quick) | compare_with_committed(
             name, args.out, args.quick
         )
-        partial = record.with_suffix(".json.partial")
-        partial.write_text(json.dumps(times, indent=1))
-        partial.replace(record)  # a kill never leaves a half-written record
+        atomic_write(record, json.dumps(times, indent=1).encode())  # a kill never leaves half a record
         print(json.dumps({name: times[name]}), flush=True)
     print(markdown(times, args.quick))
 

@@ -203,7 +203,7 @@ def gradient_penalty(nu_fn: Callable[[Any], jax.Array], points: Any) -> jax.Arra
     again w.r.t. nu's parameters by the caller.
     """
     grads = jax.tree.map(lambda g: g + EPS, jax.grad(lambda z: nu_fn(z).sum())(points))
-    if isinstance(grads, jax.Array):
+    if isinstance(grads, jax.Array):  # vectors: the norm the committed tables were trained with
         norms = jnp.linalg.norm(grads, axis=-1)
     else:
         norms = jnp.sqrt(
@@ -322,10 +322,8 @@ class ValueDICE(NetworkPolicy):
         return [Phase("policy", self.config.steps, self.update, 2 * self.config.batch_size)]
 
     def nu_params_init(self, key: jax.Array) -> Params:
-        no_action = jnp.zeros((1, self.spec.n_actions))
-        if self.spec.is_frames:
-            return self.nu.init(key, self.spec.example_input(), no_action)
-        return self.nu.init(key, jnp.zeros((1, self.spec.obs_dim + self.spec.n_actions)))
+        example = self.nu_input(self.spec.example_input(), jnp.zeros((1, self.spec.n_actions)))
+        return self.nu.init(key, *example) if self.spec.is_frames else self.nu.init(key, example)
 
     def nu_input(self, obs: jax.Array, actions: jax.Array) -> Any:
         """nu's input for states ``obs`` and one-hot ``actions``: [x, a], or on frames the pair
