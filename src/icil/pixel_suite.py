@@ -47,8 +47,8 @@ PIXEL_TASKS: dict[str, PixelTask] = {
         AtariSettings(game="beam_rider"),
         n_actions=9,
         random_return=371.36,
-        expert_return=1188.48,  # the interim expert (3.65M of 10M steps), not yet the paper's 1623.8
-        expert_env_steps=3_648_512,
+        expert_return=1631.64,  # 5.06M of the 10M steps; the paper's demonstrator: 1623.8
+        expert_env_steps=5_064_704,
     ),
 }
 
