@@ -216,7 +216,9 @@ def test_the_committed_tables_are_what_a_rerun_keeps(experiment, suite):
 def test_a_selected_cell_does_not_supersede_the_paper_default_one(tmp_path):
     committed = Path(__file__).parents[1] / "results" / "figure3-selected" / "cartpole" / "results.csv"
     rows = pd.read_csv(committed, dtype={"config_hash": str})
-    bc = rows[(rows["method"] == "bc") & (rows["run"] == 0)].to_dict("records")  # train-val and oracle rows
+    bc_run0 = rows[(rows["method"] == "bc") & (rows["run"] == 0)]
+    one_cell = bc_run0[bc_run0["config_hash"] == bc_run0["config_hash"].iloc[0]]
+    bc = one_cell.to_dict("records")  # its train-val and oracle rows
     paper = [{**row, "selection": "paper", "config_id": -1, "config_hash": "0" * 12} for row in bc[:1]]
     table = ResultsTable(tmp_path / "results.csv")
     table.append(paper)
