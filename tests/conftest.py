@@ -2,6 +2,16 @@
 
 from __future__ import annotations
 
+import os
+
+# The tests compile far more than they compute. XLA's cheap compile settings make the suite about a
+# third faster (tests/test_icil.py: 228 s -> 146 s on this 2-core machine). Every test compares
+# numbers computed under the same settings, and worker processes started by tests inherit them.
+# Set before icil (and so jax) is imported; ICIL_TEST_XLA_FULL=1 keeps XLA's defaults.
+if not os.environ.get("ICIL_TEST_XLA_FULL"):
+    _CHEAP = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_CHEAP}".strip()
+
 import pytest
 
 from icil.collect import collect

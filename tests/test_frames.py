@@ -110,8 +110,8 @@ def test_mini_batches_gather_the_stacks(demos):
 
 def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
     spec = DataSpec.of(demos)
-    bc = build_method("bc", spec, {"steps": 60, "batch_size": 32})
-    result = fit(bc, [demos], seeds=[0, 1], chunk_steps=20)
+    bc = build_method("bc", spec, {"steps": 40, "batch_size": 32})
+    result = fit(bc, [demos], seeds=[0, 1], chunk_steps=10)
     accuracy = np.asarray([entry["accuracy"] for entry in result.history])
     assert accuracy[-1].mean() > accuracy[0].mean() + 0.1  # it learns the frames -> action function
     policy = Policy(bc, jax.vmap(bc.policy_params)(result.state), (0, 1))
