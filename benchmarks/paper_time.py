@@ -11,13 +11,16 @@ started again from scratch, so that every recorded time is one uninterrupted run
 command the rows are compared with the committed table under ``results/`` (the largest and median
 absolute difference of the mean normalized return, or AUC for table 2, per method, N, k, ablation
 and environment). Prints a markdown table with the total against the three-hour target.
+
+Each command records the host it ran on (``benchmarks/machine.py``: CPU model, cores, vector
+extensions, a one-core matmul rate). The project's machine is not always the same host, so a
+measurement resumes only on a host with the same identity: a total over two hosts means nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import shutil
 import subprocess
@@ -28,6 +31,7 @@ from pathlib import Path
 import pandas as pd
 
 from icil.io import atomic_write
+from machine import host
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_HOURS = 3.0
@@ -60,7 +64,7 @@ def run_command(name: str, out: Path, quick: bool) -> dict:
     target = out / name
     shutil.rmtree(target, ignore_errors=True)  # a partial run from an interrupted measurement
     command = [sys.executable, "-m", "icil.cli", "reproduce", *arguments, "--out", str(target)]
-    load = os.getloadavg()[0]
+    machine = host()
     cpu_before, started = cpu_seconds_of_children(), time.perf_counter()
     with open(out / f"{name}.log", "w") as log:
         subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=True, cwd=ROOT)
@@ -71,7 +75,8 @@ def run_command(name: str, out: Path, quick: bool) -> dict:
         "wall_s": round(wall, 1),
         "cpu_s": round(cpu, 1),
         "cpu_s_per_wall_s": round(cpu / wall, 2),
-        "load_at_start": round(load, 2),
+        "load_at_start": machine["load"],
+        "host": machine,
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
 
@@ -107,6 +112,13 @@ def markdown(times: dict[str, dict], quick: bool) -> str:
             )
         else:
             lines.append(f"| `icil reproduce {' '.join(arguments_of(name, quick))}` | not measured yet | | |")
+    readings = [t["host"] for t in times.values() if "host" in t]
+    if readings:
+        rates = sorted(r["matmul_gflops_one_core"] for r in readings)
+        lines.append(
+            f"\nHost: {readings[0]['identity']}; one-core float32 matmul {rates[0]}-{rates[-1]} GFLOP/s "
+            "before each command (`benchmarks/machine.py`)"
+        )
     total = sum(t["wall_s"] for t in times.values()) / 3600
     missing = [n for n in COMMANDS if n not in times]
     verdict = "within" if total <= TARGET_HOURS else "over"
@@ -140,6 +152,13 @@ def main() -> None:
     if any(t["command"].endswith("--quick") != args.quick for t in times.values()):
         parser.error(
             f"{record} holds times of {'full' if args.quick else '--quick'} grids; use another --out"
+        )
+    here = host(measure=False)["identity"]
+    elsewhere = {t["host"]["identity"] for t in times.values() if "host" in t} - {here}
+    if elsewhere or (times and any("host" not in t for t in times.values())):
+        parser.error(
+            f"{record} holds times from another host ({', '.join(sorted(elsewhere)) or 'not recorded'}); "
+            f"this one is {here}. Use another --out"
         )
     for name in names:
         if name in times:

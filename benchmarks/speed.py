@@ -24,6 +24,8 @@ The last line printed is one JSON object:
     cpu_s_per_wall_s               CPU seconds of this process (all threads) per wall second of the fit:
                                    near the core count when every core works
     devices                        the XLA CPU devices the runs were dealt over (ICIL_CORES sets it)
+    host                           the CPU model, cores and vector extensions (benchmarks/machine.py):
+                                   rates from hosts with another identity are not comparable
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import numpy as np
 from icil.algorithms import DataSpec, build_method, fit
 from icil.algorithms.base import RUNS_PER_PROGRAM, flops_per_update, run_devices
 from icil.data import Transitions
+from machine import host
 
 
 def synthetic_cartpole(n: int = 2000, seed: int = 0) -> Transitions:
@@ -184,6 +187,7 @@ def main() -> None:
         "transitions": len(data),
         "config": method.config.to_dict(),
         "cpus": os.cpu_count(),
+        "host": host(measure=False)["identity"],  # the matmul reading would time the busy machine
     }
     for name, info in per_phase.items():
         print(
