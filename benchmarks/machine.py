@@ -2,10 +2,9 @@
 
     python benchmarks/machine.py            # prints one JSON object
 
-The project's "2-core machine" is not always the same host. On 2026-12-16 it was an AVX2 host whose
-single-core float32 matmul ran at 35-37 GFLOP/s, and figure-3 cells and the test suite took 1.6-2.8x
-as long as on the earlier host (131-134 GFLOP/s per core). So every timing here records ``host()``,
-and timings from hosts with another ``identity`` are not added up.
+The project's "2-core machine" is not always the same host (README, "Which machine"), and timings
+from two hosts do not compare: every timing records ``host()``, and timings from hosts with another
+``identity()`` are not added up.
 """
 
 from __future__ import annotations
@@ -58,16 +57,21 @@ def _matmul_rate(seconds: float, size: int) -> float:
     return round(2 * size**3 * count / (time.perf_counter() - started) / 1e9, 1)
 
 
-def host(measure: bool = True) -> dict:
-    """``identity`` (model, cores, vector extensions) names the host; the matmul rate is a reading,
-    lower when the machine is busy, so it is recorded with the load but not part of the identity."""
+def identity() -> str:
+    """The host's name for timings: CPU model, cores and vector extensions."""
     model, flags = cpu_flags()
     extensions = [name for name in VECTOR_EXTENSIONS if name in flags.split()]
-    identity = f"{model}, {os.cpu_count()} cores, {'+'.join(extensions) or 'no AVX'}"
-    reading = {"identity": identity, "load": round(os.getloadavg()[0], 2)}
-    if measure:
-        reading["matmul_gflops_one_core"] = matmul_gflops()
-    return reading
+    return f"{model}, {os.cpu_count()} cores, {'+'.join(extensions) or 'no AVX'}"
+
+
+def host() -> dict:
+    """``identity()`` with a reading of the moment: the load and the one-core matmul rate, both of
+    which change with what else runs, so neither is part of the identity."""
+    return {
+        "identity": identity(),
+        "load": round(os.getloadavg()[0], 2),
+        "matmul_gflops_one_core": matmul_gflops(),
+    }
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from pathlib import Path
 import pandas as pd
 
 from icil.io import atomic_write
-from machine import host
+from machine import host, identity
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_HOURS = 3.0
@@ -75,7 +75,6 @@ def run_command(name: str, out: Path, quick: bool) -> dict:
         "wall_s": round(wall, 1),
         "cpu_s": round(cpu, 1),
         "cpu_s_per_wall_s": round(cpu / wall, 2),
-        "load_at_start": machine["load"],
         "host": machine,
         "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
@@ -108,11 +107,11 @@ def markdown(times: dict[str, dict], quick: bool) -> str:
         if name in times:
             t = times[name]
             lines.append(
-                f"| `{t['command']}` | {t['wall_s'] / 60:.1f} min | {t['cpu_s_per_wall_s']} | {t['load_at_start']} |"
+                f"| `{t['command']}` | {t['wall_s'] / 60:.1f} min | {t['cpu_s_per_wall_s']} | {t['host']['load']} |"
             )
         else:
             lines.append(f"| `icil reproduce {' '.join(arguments_of(name, quick))}` | not measured yet | | |")
-    readings = [t["host"] for t in times.values() if "host" in t]
+    readings = [t["host"] for t in times.values()]
     if readings:
         rates = sorted(r["matmul_gflops_one_core"] for r in readings)
         lines.append(
@@ -153,11 +152,11 @@ def main() -> None:
         parser.error(
             f"{record} holds times of {'full' if args.quick else '--quick'} grids; use another --out"
         )
-    here = host(measure=False)["identity"]
-    elsewhere = {t["host"]["identity"] for t in times.values() if "host" in t} - {here}
-    if elsewhere or (times and any("host" not in t for t in times.values())):
+    here = identity()
+    elsewhere = {t.get("host", {}).get("identity", "not recorded") for t in times.values()} - {here}
+    if elsewhere:
         parser.error(
-            f"{record} holds times from another host ({', '.join(sorted(elsewhere)) or 'not recorded'}); "
+            f"{record} holds times from another host ({', '.join(sorted(elsewhere))}); "
             f"this one is {here}. Use another --out"
         )
     for name in names:

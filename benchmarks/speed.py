@@ -41,7 +41,7 @@ import numpy as np
 from icil.algorithms import DataSpec, build_method, fit
 from icil.algorithms.base import RUNS_PER_PROGRAM, flops_per_update, run_devices
 from icil.data import Transitions
-from machine import host
+from machine import identity
 
 
 def synthetic_cartpole(n: int = 2000, seed: int = 0) -> Transitions:
@@ -187,7 +187,7 @@ def main() -> None:
         "transitions": len(data),
         "config": method.config.to_dict(),
         "cpus": os.cpu_count(),
-        "host": host(measure=False)["identity"],  # the matmul reading would time the busy machine
+        "host": identity(),
     }
     for name, info in per_phase.items():
         print(

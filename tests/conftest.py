@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 # The tests compile far more than they compute. XLA's cheap compile settings make the suite about a
-# third faster (tests/test_icil.py: 228 s -> 146 s on this 2-core machine). Every test compares
+# third faster (tests/test_icil.py: 228 s -> 146 s on the AVX2 host of 2026-12-16). Every test compares
 # numbers computed under the same settings, and worker processes started by tests inherit them.
 # Set before icil (and so jax) is imported; ICIL_TEST_XLA_FULL=1 keeps XLA's defaults.
 if not os.environ.get("ICIL_TEST_XLA_FULL"):
