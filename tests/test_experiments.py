@@ -151,6 +151,7 @@ def test_each_cell_records_its_full_config(tmp_path, grid_file):
     assert entry["method_config"]["steps"] == 30 and entry["method_config"]["hidden_sizes"] == [64, 64]
 
 
+@pytest.mark.slow  # two 8-cell sweeps, about 30 s; tests/test_workers.py runs --jobs 2 in CI
 def test_cells_in_parallel_worker_processes_give_the_same_table(tmp_path, grid_file):
     grid = load_grid("figure3", file=grid_file)
     run_grid(grid, tmp_path / "one", jobs=1)

@@ -108,13 +108,19 @@ def test_mini_batches_gather_the_stacks(demos):
     assert np.array_equal(np.asarray(batch.actions), demos.actions[index])
 
 
-def test_bc_on_frames_fits_saves_and_acts(demos, tmp_path):
-    spec = DataSpec.of(demos)
-    bc = build_method("bc", spec, {"steps": 40, "batch_size": 32})
+@pytest.mark.slow  # 80 CNN updates and their compile: about 50 s (the grid test below trains BC too)
+def test_bc_on_frames_fits(demos):
+    bc = build_method("bc", DataSpec.of(demos), {"steps": 40, "batch_size": 32})
     result = fit(bc, [demos], seeds=[0, 1], chunk_steps=10)
     accuracy = np.asarray([entry["accuracy"] for entry in result.history])
     assert accuracy[-1].mean() > accuracy[0].mean() + 0.1  # it learns the frames -> action function
-    policy = Policy(bc, jax.vmap(bc.policy_params)(result.state), (0, 1))
+
+
+def test_a_policy_on_frames_saves_loads_and_acts(demos, tmp_path):
+    spec = DataSpec.of(demos)
+    bc = build_method("bc", spec, {})
+    states = jax.vmap(bc.init)(jax.random.split(jax.random.PRNGKey(0), 2))
+    policy = Policy(bc, jax.vmap(bc.policy_params)(states), (0, 1))
     policy.save(tmp_path / "policy")
     loaded = Policy.load(tmp_path / "policy")
     assert loaded.method.spec == spec
@@ -183,7 +189,8 @@ def test_edm_on_frames_samples_in_pixel_space(demos):
     assert np.isfinite(result.history[-1]["loss"]).all()
 
 
-@pytest.mark.parametrize("name", ["valuedice", "valuedice-irm"])
+# ValueDICE-IRM adds only the orthogonal regulariser to these networks: about 20 s more, kept out of CI
+@pytest.mark.parametrize("name", ["valuedice", pytest.param("valuedice-irm", marks=pytest.mark.slow)])
 def test_valuedice_on_frames_takes_a_few_updates(demos, name):
     spec = DataSpec.of(demos)
     with pytest.raises(IcilError, match="normalize_states is for vector states"):

@@ -105,7 +105,11 @@ def nonzero_groups(grad: dict) -> set[str]:
 # --------------------------------------------------------------------------- gradient routing
 
 
-@pytest.mark.parametrize(("quirks", "expected"), [("paper", PAPER_GROUPS), ("official", OFFICIAL_GROUPS)])
+# the official mode compiles its own update (about 12 s each); its gradient routing runs with `-m slow`
+@pytest.mark.parametrize(
+    ("quirks", "expected"),
+    [("paper", PAPER_GROUPS), pytest.param("official", OFFICIAL_GROUPS, marks=pytest.mark.slow)],
+)
 def test_each_term_reaches_exactly_its_algorithm_2_groups(data, quirks, expected) -> None:
     grads, _ = term_gradients(make(data, quirks=quirks), data)
     assert set(grads) == set(expected)
@@ -154,7 +158,7 @@ def test_ablation_switches_remove_a_terms_gradient(data, switch, term) -> None:
     assert nonzero_groups(grads["pi"]) == {"phi", "pi"}
 
 
-@pytest.mark.parametrize("quirks", ["paper", "official"])
+@pytest.mark.parametrize("quirks", ["paper", pytest.param("official", marks=pytest.mark.slow)])
 def test_update_steps_every_group_with_the_sum_of_its_terms(data, quirks) -> None:
     """One Adam step on the summed term gradients; phi and pi take a second step in official mode."""
     method = make(data, quirks=quirks)

@@ -353,6 +353,7 @@ def test_a_tie_at_three_decimals_goes_to_fewer_features_then_to_the_name():
 # --------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow  # trains and evaluates every variant on the clinical suite: about 30 s
 def test_a_tiny_calibration_writes_its_tables_rule_and_choice(tmp_path):
     grid = load_grid(
         "table2-calibration",
