@@ -213,7 +213,7 @@ def held_out_loglik(policy, data) -> float:
     return float(np.mean(per_env))
 
 
-def test_selection_takes_the_argmax_of_held_out_loglik_and_never_reads_the_test_env(tmp_path):
+def test_selection_takes_the_argmax_of_held_out_loglik_and_never_reads_the_test_env(tmp_path, capsys):
     base = get_suite("cartpole")
     (cell,) = tiny_grid(tmp_path).cells()
     datasets = [demonstrations(base, 5, run) for run in range(2)]
@@ -234,6 +234,12 @@ def test_selection_takes_the_argmax_of_held_out_loglik_and_never_reads_the_test_
     assert outcome.selected.tolist() == scores.argmax(axis=0).tolist()
     assert set(outcome.rows["env"]) == {"train0"} and set(outcome.rows["selection"]) == {"train-val"}
     assert outcome.rows["config_id"].tolist() == outcome.selected.tolist()
+    # a line per trained config, as it finishes, with the scores it was selected on
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(outcome.fits) == 2
+    for fit, line in zip(outcome.fits, lines, strict=True):
+        assert line.startswith(f"  {blind.label()}: config {fit.config_id + 1}/2 trained in ")
+        assert f"held-out log-lik {np.mean(fit.val_loglik):.3f}" in line
     # with the test environment rolled out, and its factors changed, the choice stays the same
     seen = [search_cell(cell, suite, datasets) for suite in (base, OtherTestSuite("cartpole"))]
     for other in seen:

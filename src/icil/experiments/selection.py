@@ -379,13 +379,25 @@ def fit_search(cell: Cell, suite: Any, datasets: Sequence[Transitions]) -> Searc
     # The split depends on the grid seed and the run alone: every method holds out the same trajectories.
     splits = [split_holdout(d, selection.holdout, (selection.seed, r)) for r, d in enumerate(datasets)]
     train, heldout = [s[0] for s in splits], [s[1] for s in splits]
-    fits = [
-        train_config(cell, index, overrides, train, heldout, suite)
-        for index, overrides in enumerate(selection.configs(cell.learner))
-    ]
+    configs = selection.configs(cell.learner)
+    fits = []
+    for index, overrides in enumerate(configs):
+        config_started = time.perf_counter()
+        fits.append(train_config(cell, index, overrides, train, heldout, suite))
+        _report_config(cell, fits[-1], len(configs), time.perf_counter() - config_started)
     selected = pick(np.stack([f.val_loglik for f in fits]))
     counts = [d.env_counts().tolist() for d in heldout]
     return SearchFits(fits, selected, counts, time.perf_counter() - started)
+
+
+def _report_config(cell: Cell, fit: ConfigFit, n_configs: int, seconds: float) -> None:
+    """A line per trained config: a selection cell trains ``n_configs`` of them and can take an hour.
+    Printed to stdout, which a sweep's progress bar (or a worker's inherited log) shows as it comes."""
+    print(
+        f"  {cell.label()}: config {fit.config_id + 1}/{n_configs} trained in {seconds:.0f} s, "
+        f"held-out log-lik {np.mean(fit.val_loglik):.3f}, accuracy {np.mean(fit.heldout_accuracy):.3f}",
+        flush=True,
+    )
 
 
 def search_cell(cell: Cell, suite: ControlSuite, datasets: Sequence[Transitions]) -> SearchOutcome:
