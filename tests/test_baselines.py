@@ -321,6 +321,7 @@ def test_obs_moments_merge_batches_exactly():
     assert float(moments.count) == 300
 
 
+@pytest.mark.slow  # trains nu on CartPole demonstrations: about 18 s (ValueDICE trains in CI above)
 def test_valuedice_nu_tells_expert_actions_apart_on_cartpole():
     """On raw CartPole states (pole angle std 0.006) the GP's unit input gradient leaves nu blind to
     the features the expert acts on: its implied policy argmin_a nu(x, a) stalls at 0.80-0.82

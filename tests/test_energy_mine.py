@@ -159,6 +159,7 @@ def test_reverse_gradient_negates_gradients_only() -> None:
     np.testing.assert_allclose(jax.grad(f)(tree)["w"], [-2.0, -4.0])
 
 
+@pytest.mark.slow  # trains MINE to convergence: about 15 s (tests/test_icil.py checks its ascent in CI)
 def test_mine_separates_dependent_from_independent_pairs() -> None:
     network = mine.statistics_network((32, 32))
     key = jax.random.PRNGKey(0)

@@ -148,8 +148,15 @@ def test_mine_ascends_while_encoders_descend(data) -> None:
     assert estimate(stepped({"phi", "mu"})) < before
 
 
+# each switch compiles its own update (about 12 s); CI checks two, `-m slow` the other two
 @pytest.mark.parametrize(
-    ("switch", "term"), [("use_inv", "inv"), ("use_dyn", "dyn"), ("use_mi", "mi"), ("use_energy", "energy")]
+    ("switch", "term"),
+    [
+        pytest.param("use_inv", "inv", marks=pytest.mark.slow),
+        ("use_dyn", "dyn"),
+        pytest.param("use_mi", "mi", marks=pytest.mark.slow),
+        ("use_energy", "energy"),
+    ],
 )
 def test_ablation_switches_remove_a_terms_gradient(data, switch, term) -> None:
     grads, _ = term_gradients(make(data, **{switch: False}), data)
