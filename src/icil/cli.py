@@ -6,7 +6,7 @@ import math
 import signal
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -14,6 +14,9 @@ from rich.markup import escape
 from rich.table import Table
 
 from icil.errors import IcilError
+
+if TYPE_CHECKING:
+    from icil.experiments.grid import Grid
 
 app = typer.Typer(
     help="Invariant Causal Imitation Learning: learn from several environments, act well in a new one.",
@@ -742,18 +745,7 @@ def reproduce(
         eval_envs=_str_list(eval_envs),
     )
     grid.check_known()
-    cells = grid.cells()
-    rollouts = "" if grid.experiment.startswith("table2") else f", {grid.episodes} episodes per environment"
-    console.print(
-        f"{grid.experiment}: {len(cells)} cells x {grid.runs} runs, {grid.steps} updates{rollouts}; results under {out}"
-    )
-    if grid.selection is not None:
-        selection = grid.selection
-        console.print(
-            f"model selection {selection.rule}: {selection.n_configs} configs per method, "
-            f"{selection.holdout:.0%} of each training environment's trajectories held out"
-            + (", test-env oracle reported (every config rolled out)" if selection.oracle else "")
-        )
+    _describe_sweep(grid, out)
     with output_lock(out, wait=wait), sweep_progress(grid.experiment, console) as on_cell:
         tables = run_grid(
             grid,
@@ -773,6 +765,22 @@ def reproduce(
         console.print(read_choice_line(root / CHOICE_FILE), highlight=False)
     console.print("tables: " + ", ".join(str(t) for t in tables))
     console.print("figures and reports: " + ", ".join(str(w) for w in written))
+
+
+def _describe_sweep(grid: Grid, out: Path) -> None:
+    """What a sweep will run, before it starts: its cells, runs, updates and selection protocol."""
+    rollouts = "" if grid.experiment.startswith("table2") else f", {grid.episodes} episodes per environment"
+    console.print(
+        f"{grid.experiment}: {len(grid.cells())} cells x {grid.runs} runs, {grid.steps} updates{rollouts}; "
+        f"results under {out}"
+    )
+    if grid.selection is not None:
+        selection = grid.selection
+        console.print(
+            f"model selection {selection.rule}: {selection.n_configs} configs per method, "
+            f"{selection.holdout:.0%} of each training environment's trajectories held out"
+            + (", test-env oracle reported (every config rolled out)" if selection.oracle else "")
+        )
 
 
 @app.command()
