@@ -21,8 +21,8 @@ from icil.algorithms import METHODS, get_method
 from icil.errors import IcilError
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
-from icil.experiments.results_table import COLUMNS, read_results
-from icil.experiments.runner import run_grid
+from icil.experiments.results_table import COLUMNS, KEY_COLUMNS, read_results
+from icil.experiments.runner import SUPERSEDED_SEARCH_FILE, record_search, run_grid
 from icil.experiments.selection import pick, search_cell, split_holdout
 from icil.experiments.suites import demonstrations
 from icil.suites import ControlSuite, get_suite
@@ -305,6 +305,27 @@ def test_a_resumed_selection_sweep_keeps_its_record_and_the_report_draws_it(swee
     report = (table.parent / "report.md").read_text()
     assert "## Figure 3: cartpole\n" in report and "(selected by train-domain validation)" in report
     assert "(test-env oracle, upper bound)" in report and "train0" in report
+
+
+def test_a_rerun_cell_moves_its_earlier_search_beside_the_table_and_keeps_the_others(sweep, tmp_path):
+    grid, table = sweep
+    (cell,) = grid.cells()
+    search = pd.read_csv(table.with_name("search.csv"), dtype={"config_hash": str})
+    earlier = search.assign(config_hash="0123456789ab")  # the same cell under an earlier search space
+    other = search.assign(method="rcal")  # another cell's search
+    path = tmp_path / "search.csv"
+    pd.concat([earlier, other, search], ignore_index=True).to_csv(path, index=False)
+    rows = search.drop(columns=[*KEY_COLUMNS]).to_dict("records")
+    record_search(path, cell, rows)
+    kept = pd.read_csv(path, dtype={"config_hash": str})
+    assert len(kept) == 2 * len(search)  # the other cell's and this cell's new rows, once
+    pd.testing.assert_frame_equal(kept[kept["method"] == "rcal"].reset_index(drop=True), other)
+    assert set(kept.loc[kept["method"] == cell.method, "config_hash"]) == {cell.config_hash()}
+    moved = pd.read_csv(tmp_path / SUPERSEDED_SEARCH_FILE, dtype={"config_hash": str})
+    pd.testing.assert_frame_equal(moved, earlier)
+    record_search(path, cell, rows)  # rerun under the same config: replaced, nothing more moved
+    assert len(pd.read_csv(path)) == 2 * len(search)
+    assert len(pd.read_csv(tmp_path / SUPERSEDED_SEARCH_FILE)) == len(earlier)
 
 
 def test_an_older_table_without_the_selection_columns_still_loads(tmp_path):

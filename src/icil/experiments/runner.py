@@ -203,17 +203,32 @@ def record_curves(
     write_curves_csv(folder, cell.config_hash(), curves, search_rows)
 
 
+SUPERSEDED_SEARCH_FILE = "superseded_search.csv"
+"""Beside ``search.csv``: the searches of cells that were run again with another config."""
+
+
 def record_search(path: Path, cell: Cell, rows: Sequence[dict[str, Any]]) -> None:
-    """Put a selection cell's rows (one per config and run) into ``search.csv``, replacing its old ones."""
+    """Put a selection cell's rows (one per config and run) into ``search.csv``, replacing its old
+    ones. The search of an earlier config of the cell (another hash than the cell's, as in
+    ``superseded.csv``) moves to ``superseded_search.csv``: ``search.csv`` holds one search per cell."""
     key = dict(zip(KEY_COLUMNS, _cell_key(cell), strict=True))
     new = pd.DataFrame([{**key, **row} for row in rows])
     with file_lock(path):
         current = _read_search(path)
-        if current is not None:
-            current = current[current["config_hash"] != cell.config_hash()]
+        if current is not None and not current.empty:
+            same_cell = np.logical_and.reduce([current[name] == key[name] for name in KEY_COLUMNS[:-1]])
+            earlier = same_cell & ~current["config_hash"].isin(cell.config_hashes())
+            if earlier.any():
+                _append_csv(path.with_name(SUPERSEDED_SEARCH_FILE), current[earlier])
+            current = current[~same_cell]
         write_csv(
             new if current is None or current.empty else pd.concat([current, new], ignore_index=True), path
         )
+
+
+def _append_csv(path: Path, rows: pd.DataFrame) -> None:
+    before = _read_search(path)
+    write_csv(rows if before is None or before.empty else pd.concat([before, rows], ignore_index=True), path)
 
 
 def _read_search(path: Path) -> pd.DataFrame | None:
