@@ -12,10 +12,11 @@ import pandas as pd
 import pytest
 
 from grids import tiny_grid_toml
+from icil.cli import main
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import COLUMNS, ResultsTable
-from icil.experiments.runner import run_grid
+from icil.experiments.runner import pending_cells, recorded_cell_seconds, run_grid
 
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["train0", "test"])
 TIMING = ["wall_s", "train_s", "eval_s", "code_version"]
@@ -232,3 +233,47 @@ def test_a_selected_cell_does_not_supersede_the_paper_default_one(tmp_path):
     assert pd.read_csv(tmp_path / "superseded.csv", dtype={"config_hash": str})["config_hash"].tolist() == [
         "0" * 12
     ]
+
+
+def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, capsys):
+    committed = Path(__file__).parents[1] / "results" / "figure3-selected" / "cartpole" / "results.csv"
+    table = pd.read_csv(committed, dtype={"config_hash": str})
+    table = table[~((table["method"] == "bc") & (table["n_traj"] == 1)) & (table["method"] != "icil")]
+    copy = tmp_path / "figure3-selected" / "cartpole" / "results.csv"
+    copy.parent.mkdir(parents=True)
+    table.to_csv(copy, index=False)
+    written = copy.read_bytes()
+    grid = load_grid("figure3-selected", suites=["cartpole"])
+    pending = pending_cells(grid, tmp_path)
+    in_table = set(zip(table["method"], table["n_traj"], strict=True))
+    assert {(c.method, c.n_traj) for c in pending} == {(c.method, c.n_traj) for c in grid.cells()} - in_table
+    estimates = dict(
+        zip(((c.method, c.n_traj) for c in pending), recorded_cell_seconds(tmp_path, pending), strict=True)
+    )
+    bc_cells = table[table["method"] == "bc"].groupby("n_traj")["wall_s"].first()
+    assert estimates[("bc", 1)] == pytest.approx(bc_cells.median())
+    assert all(estimates[("icil", n)] is None for n in grid.n_traj)  # none of its cells in the table
+
+    saved = sys.argv
+    sys.argv = [
+        "icil",
+        "reproduce",
+        "figure3-selected",
+        "--suite",
+        "cartpole",
+        "--out",
+        str(tmp_path),
+        "--plan",
+    ]
+    try:
+        main()
+    except SystemExit as exit_info:
+        assert exit_info.code in (None, 0)
+    finally:
+        sys.argv = saved
+    printed = capsys.readouterr().out
+    assert f"to run: cartpole bc N=1 train-val x8 (about {bc_cells.median() / 60:.0f} min)" in printed
+    assert "to run: cartpole icil N=20 train-val x8 (no recorded time)" in printed
+    assert f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables" in printed
+    assert copy.read_bytes() == written  # a plan runs nothing and writes nothing
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["results.csv"]

@@ -710,6 +710,10 @@ def reproduce(
     wait: Annotated[
         bool, typer.Option(help="wait for another sweep writing into OUT instead of refusing")
     ] = False,
+    plan: Annotated[
+        bool,
+        typer.Option(help="list the cells still to run, each with an estimate of its time, and stop"),
+    ] = False,
 ) -> None:
     """Run one of the paper's experiments (resumable), then draw its figures and report."""
     from icil.experiments.calibration import CALIBRATION, CHOICE_FILE, read_choice_line, write_calibration
@@ -745,7 +749,9 @@ def reproduce(
         eval_envs=_str_list(eval_envs),
     )
     grid.check_known()
-    _describe_sweep(grid, out)
+    _describe_sweep(grid, out, retry_failed, plan)
+    if plan:
+        return
     with output_lock(out, wait=wait), sweep_progress(grid.experiment, console) as on_cell:
         tables = run_grid(
             grid,
@@ -767,8 +773,9 @@ def reproduce(
     console.print("figures and reports: " + ", ".join(str(w) for w in written))
 
 
-def _describe_sweep(grid: Grid, out: Path) -> None:
-    """What a sweep will run, before it starts: its cells, runs, updates and selection protocol."""
+def _describe_sweep(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
+    """What a sweep will run, before it starts: its cells, runs, updates and selection protocol,
+    what is already in its tables and what the rest may take (each cell, with ``plan``)."""
     rollouts = "" if grid.experiment.startswith("table2") else f", {grid.episodes} episodes per environment"
     console.print(
         f"{grid.experiment}: {len(grid.cells())} cells x {grid.runs} runs, {grid.steps} updates{rollouts}; "
@@ -781,6 +788,26 @@ def _describe_sweep(grid: Grid, out: Path) -> None:
             f"{selection.holdout:.0%} of each training environment's trajectories held out"
             + (", test-env oracle reported (every config rolled out)" if selection.oracle else "")
         )
+    _describe_pending(grid, out, retry_failed, plan)
+
+
+def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
+    from icil.experiments.runner import pending_cells, recorded_cell_seconds
+
+    pending = pending_cells(grid, out, retry_failed)
+    estimates = recorded_cell_seconds(out, pending)
+    if plan:
+        for cell, seconds in zip(pending, estimates, strict=True):
+            about = "no recorded time" if seconds is None else f"about {seconds / 60:.0f} min"
+            console.print(f"  to run: {cell.label()} ({about})", highlight=False)
+    known = [seconds for seconds in estimates if seconds is not None]
+    line = f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables, {len(pending)} to run"
+    if known:
+        line += (
+            f"; about {sum(known) / 3600:.1f} h of cell time for {len(known)} of them (per cell, the"
+            " median time of its method's cells in its table, on the machines that ran them)"
+        )
+    console.print(line, highlight=False)
 
 
 @app.command()

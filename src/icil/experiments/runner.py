@@ -272,6 +272,46 @@ CellHook = Callable[[Cell, list[dict[str, Any]], int, int], None]
 rows (an upper bound, not a result) are left out."""
 
 
+def _tables(out: Path, cells: Sequence[Cell]) -> dict[Path, ResultsTable]:
+    return {path: ResultsTable(path) for path in dict.fromkeys(table_path(out, cell) for cell in cells)}
+
+
+def _pending(
+    out: Path, cells: Sequence[Cell], tables: dict[Path, ResultsTable], retry_failed: bool
+) -> list[Cell]:
+    finished = {path: table.finished(retry_failed) for path, table in tables.items()}
+    return [cell for cell in cells if not _is_done(cell, finished[table_path(out, cell)])]
+
+
+def pending_cells(grid: Grid, out: Path, retry_failed: bool = False) -> list[Cell]:
+    """The cells of ``grid`` that a sweep into ``out`` would run: those not yet in their tables."""
+    cells = grid.cells()
+    return _pending(out, cells, _tables(out, cells), retry_failed)
+
+
+def recorded_cell_seconds(out: Path, cells: Sequence[Cell]) -> list[float | None]:
+    """Per cell, the median wall time of the cells of the same method (and the same selection
+    rule) already in its table under ``out``: what the cell may cost on the machine that ran
+    those, or None where its table has none."""
+    times: dict[tuple[Path, str, bool], float | None] = {}
+    frames = {path: table.frame for path, table in _tables(out, cells).items()}
+    estimates = []
+    for cell in cells:
+        path = table_path(out, cell)
+        key = (path, cell.method, cell.selection is not None)
+        if key not in times:
+            frame = frames[path]
+            mine = frame[
+                (frame["method"] == cell.method)
+                & (frame["status"] == "ok")
+                & ((frame["selection"] != "paper") == (cell.selection is not None))
+            ]
+            per_cell = mine.groupby(list(KEY_COLUMNS))["wall_s"].first()
+            times[key] = float(per_cell.median()) if len(per_cell) else None
+        estimates.append(times[key])
+    return estimates
+
+
 def run_grid(
     grid: Grid,
     out: Path,
@@ -308,12 +348,8 @@ def _run_grid_locked(
     jobs: int,
 ) -> list[Path]:
     cells = grid.cells()
-    tables: dict[Path, ResultsTable] = {}
-    for cell in cells:
-        path = table_path(out, cell)
-        if path not in tables:
-            tables[path] = ResultsTable(path)
-    pending = [c for c in cells if not _is_done(c, tables[table_path(out, c)].finished(retry_failed))]
+    tables = _tables(out, cells)
+    pending = _pending(out, cells, tables, retry_failed)
     runners = {
         "local": functools.partial(_run_local, jobs=jobs),
         "ray": functools.partial(_run_ray, address=address),
