@@ -2,11 +2,15 @@
 
 Reads the committed model-selection sweeps (``results/figure3-selected/<suite>/search.csv`` and
 ``configs.json``) and, per suite, N and method, sets the rule the protocol uses (the highest held-out
-action log-likelihood) beside two things that explain its choices:
+action log-likelihood) beside what explains its choices:
 
 - how the held-out log-likelihood follows the learning rate: the within-run correlation of
   log(learning rate) with held-out log-likelihood over the 8 configs, and the mean rank of the chosen
   config's learning rate (1 = the lowest of the 8);
+- whether the held-out score points towards the test environment at all: the within-run
+  correlation of held-out log-likelihood with test return over the 8 configs (where the sweep
+  rolled every config out). Negative: the configs that fit the training environments best
+  transfer worst;
 - the same held-out split scored by accuracy instead (the config with the highest held-out accuracy,
   ties broken by log-likelihood). This rule is a diagnostic, computed after the test returns were
   seen: it is reported to show where the two scores of the same split disagree, never to select.
@@ -103,13 +107,22 @@ def read_search(root: Path) -> pd.DataFrame:
     return search
 
 
+def _within_run_correlation(runs, x: pd.Series | str, y: str) -> float:
+    """Mean over runs of the correlation of ``x`` and ``y`` over the configs (NaN where one is constant)."""
+    values = []
+    for _, run in runs:
+        left = run[x] if isinstance(x, str) else x.loc[run.index]
+        if left.nunique() > 1 and run[y].nunique() > 1:
+            values.append(np.corrcoef(left, run[y])[0, 1])
+    return float(np.mean(values)) if values else np.nan
+
+
 def cell_summary(cell: pd.DataFrame) -> dict[str, float]:
     """One (suite, N, method) cell: the protocol's choice, the accuracy diagnostic and the oracle."""
     runs = cell.groupby("run")
     by_loglik = cell.loc[runs["val_loglik"].idxmax()]
     by_accuracy = cell.sort_values(["heldout_accuracy", "val_loglik"], ascending=False).groupby("run").head(1)
     lr_rank = runs["learning_rate"].rank(method="min")
-    correlation = [np.corrcoef(np.log(run["learning_rate"]), run["val_loglik"])[0, 1] for _, run in runs]
     test = "test_normalized_return"
     has_test = test in cell and cell[test].notna().all()
     return {
@@ -120,7 +133,8 @@ def cell_summary(cell: pd.DataFrame) -> dict[str, float]:
         "selected_lr_rank": lr_rank.loc[by_loglik.index].mean(),
         "selected_heldout_accuracy": by_loglik["heldout_accuracy"].mean(),
         "best_heldout_accuracy": runs["heldout_accuracy"].max().mean(),
-        "corr_log_lr_val_loglik": float(np.nanmean(correlation)),
+        "corr_log_lr_val_loglik": _within_run_correlation(runs, np.log(cell["learning_rate"]), "val_loglik"),
+        "corr_val_loglik_test": _within_run_correlation(runs, "val_loglik", test) if has_test else np.nan,
         "val_loglik_min": cell["val_loglik"].min(),
         "val_loglik_max": cell["val_loglik"].max(),
         "train_minus_heldout_accuracy": (cell["train_accuracy"] - cell["heldout_accuracy"]).mean(),
@@ -140,6 +154,10 @@ def _score(value: float) -> str:
     return "-" if np.isnan(value) else f"{value:.3f}"
 
 
+def _signed(value: float) -> str:
+    return "-" if np.isnan(value) else f"{value:+.2f}"
+
+
 def report(table: pd.DataFrame) -> str:
     lines = [
         "# What training-domain validation chooses",
@@ -148,19 +166,21 @@ def report(table: pd.DataFrame) -> str:
         "chosen by the protocol's rule (held-out log-likelihood, `train-val`), by held-out accuracy on the "
         "same split (a diagnostic computed after the fact, never used to select) and by the test-environment "
         "oracle (upper bound). lr rank: the chosen config's learning rate among the 8 (1 = lowest). "
-        "corr: within-run correlation of log(learning rate) and held-out log-likelihood. acc: held-out "
+        "corr lr: within-run correlation of log(learning rate) and held-out log-likelihood; corr test: of "
+        "held-out log-likelihood and test return. acc: held-out "
         "accuracy of the chosen config and the best held-out accuracy among the 8. "
         "Written by `python benchmarks/selection_rules.py`.",
         "",
-        "| suite | N | method | test: train-val | test: accuracy rule | test: oracle | lr rank | corr | "
+        "| suite | N | method | test: train-val | test: accuracy rule | test: oracle | corr test | lr rank | corr lr | "
         "acc chosen / best | held-out log-lik range | train - held-out acc |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in table.itertuples():
         lines.append(
             f"| {row.suite} | {row.n_traj} | {row.method} | {_score(row.test_train_val)} | "
-            f"{_score(row.test_heldout_accuracy_rule)} | {_score(row.test_oracle)} | {row.selected_lr_rank:.1f} | "
-            f"{row.corr_log_lr_val_loglik:+.2f} | {row.selected_heldout_accuracy:.3f} / "
+            f"{_score(row.test_heldout_accuracy_rule)} | {_score(row.test_oracle)} | {_signed(row.corr_val_loglik_test)} | "
+            f"{row.selected_lr_rank:.1f} | "
+            f"{_signed(row.corr_log_lr_val_loglik)} | {row.selected_heldout_accuracy:.3f} / "
             f"{row.best_heldout_accuracy:.3f} | {row.val_loglik_min:.2f} to {row.val_loglik_max:.2f} | "
             f"{row.train_minus_heldout_accuracy:.3f} |"
         )
