@@ -277,3 +277,31 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     assert f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables" in printed
     assert copy.read_bytes() == written  # a plan runs nothing and writes nothing
     assert sorted(p.name for p in copy.parent.iterdir()) == ["results.csv"]
+
+
+def test_the_report_names_the_methods_that_do_not_fit_their_training_environment(tmp_path):
+    def rows(method: str, n_traj: int, train0: float) -> list[dict]:
+        base = {column: "" for column in COLUMNS}
+        base.update(experiment="figure3", suite="cartpole", method=method, n_traj=n_traj, n_spurious=3)
+        base.update(ablation="full", config_hash=f"{method}{n_traj}", status="ok", test_factors="1 1 1")
+        return [
+            {**base, "run": run, "env": env, "return": 1.0, "normalized_return": value}
+            for run in range(2)
+            for env, value in (("train0", train0), ("test", 0.5))
+        ]
+
+    table = tmp_path / "figure3" / "cartpole" / "results.csv"
+    table.parent.mkdir(parents=True)
+    frame = [
+        *rows("bc", 1, 1.0),
+        *rows("bc", 5, 0.95),
+        *rows("valuedice", 5, 0.4),
+        *rows("valuedice", 1, 0.3),
+    ]
+    pd.DataFrame(frame, columns=list(COLUMNS)).to_csv(table, index=False)
+    report_directory(tmp_path)
+    text = (table.parent / "report.md").read_text()
+    assert "Below 0.9 in train0, so not fitting their own training data: VDICE (N = 1, 5)." in text
+    pd.DataFrame([r for r in frame if r["method"] == "bc"], columns=list(COLUMNS)).to_csv(table, index=False)
+    report_directory(tmp_path)
+    assert "Every method reaches 0.9 in train0 at every N." in (table.parent / "report.md").read_text()

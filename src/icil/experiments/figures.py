@@ -299,7 +299,29 @@ def _train0_table(frame: pd.DataFrame, series: str) -> list[str]:
     table = summarize(train0, [series, "n_traj"])
     if series == "method":
         table = table.assign(method=table["method"].map(_name))
-    return ["Training environment 0 (train0):", "", *_markdown(table, series, "n_traj"), ""]
+    return [
+        "Training environment 0 (train0):",
+        "",
+        *_markdown(table, series, "n_traj"),
+        "",
+        *_not_fitting(table, series),
+    ]
+
+
+FITS = 0.9
+"""The normalized return in training environment 0 below which a method does not fit its own data
+(issue 10: a baseline that does not fit is a bug to find, not a result)."""
+
+
+def _not_fitting(train0: pd.DataFrame, series: str) -> list[str]:
+    low = train0[train0["mean"] < FITS]
+    if low.empty:
+        return [f"Every {series} reaches {FITS} in train0 at every N.", ""]
+    names = [
+        f"{name} (N = {', '.join(str(n) for n in sorted(part['n_traj']))})"
+        for name, part in low.groupby(series, sort=False)
+    ]
+    return [f"Below {FITS} in train0, so not fitting their own training data: {'; '.join(names)}.", ""]
 
 
 def _icil_against_best_baseline(table: pd.DataFrame, rows: pd.DataFrame) -> list[str]:
