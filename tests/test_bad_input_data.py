@@ -32,6 +32,7 @@ from icil.errors import IcilError
 from icil.policy import Policy, from_fit
 from icil.suites import get_suite
 from icil.tabular import transitions_from_table
+from in_process import run_icil
 
 TABLE_OPTIONS = {"covariates": ["x1", "x2"], "current_covariates": ["s"], "history": 2, "test_site": "C"}
 
@@ -517,33 +518,38 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "icil.cli", *args], capture_output=True, text=True)
 
 
+# one case in its own process (the exit code a shell sees), the others in this one
 @pytest.mark.parametrize(
-    "write, args, expected",
+    "write, args, expected, own_process",
     [
         (
             lambda r: npz_bytes(r, b""),
             ("train", "--method", "bc", "--data", "{ds}", "--out", "{out}"),
             "empty",
+            True,
         ),
         (
             lambda r: manifest(r, n_actions=2.7),
             ("train", "--method", "bc", "--data", "{ds}", "--out", "{out}"),
             "n_actions",
+            False,
         ),
         (
             lambda r: policy_json(r, lambda c: c["spec"].update(obs_dim="x")),
             ("evaluate", "--policy", "{policy}", "--data", "{ds}"),
             "spec.obs_dim",
+            False,
         ),
         (
             lambda r: table_bytes(r, bytes(range(256))),
             ("collect", "--from-table", "{table}", "--out", "{out}"),
             "binary",
+            False,
         ),
     ],
     ids=["empty-npz", "n-actions-2.7", "policy-obs-dim", "binary-table"],
 )
-def test_cli_exit_code_and_one_line(inputs: Path, write, args, expected) -> None:
+def test_cli_exit_code_and_one_line(inputs: Path, write, args, expected, own_process, capsys) -> None:
     write(inputs)
     before = snapshot(inputs)
     paths = {
@@ -552,7 +558,8 @@ def test_cli_exit_code_and_one_line(inputs: Path, write, args, expected) -> None
         "policy": inputs / "policy",
         "table": inputs / "stays.csv",
     }
-    done = run_cli(*(arg.format(**paths) for arg in args))
+    argv = [arg.format(**paths) for arg in args]
+    done = run_cli(*argv) if own_process else run_icil(capsys, *argv)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and expected in lines[0], done.stderr
     assert snapshot(inputs) == before and not (inputs / "out").exists()

@@ -70,25 +70,22 @@ def test_irm_ce_penalty_matches_closed_form():
     key_logits, key_actions = jax.random.split(jax.random.PRNGKey(0))
     logits = 3.0 * jax.random.normal(key_logits, (32, 4))
     actions = jax.random.randint(key_actions, (32,), 0, 4)
-    assert irm.ce_penalty(logits, actions) > 1e-6
-    np.testing.assert_allclose(
-        irm.ce_penalty(logits, actions), irm.ce_penalty_closed_form(logits, actions), rtol=1e-5
-    )
+    # each function as one program: op by op, this test compiles some 300 small ones
+    penalty, closed_form = jax.jit(irm.ce_penalty), jax.jit(irm.ce_penalty_closed_form)
+    assert penalty(logits, actions) > 1e-6
+    np.testing.assert_allclose(penalty(logits, actions), closed_form(logits, actions), rtol=1e-5)
     # the per-environment jvp form used by the methods gives the same per-environment values
     env_ids = jnp.arange(32) % 2
     masks = irm.env_masks(env_ids, 2)
-    risks = ce_env_risks(logits, actions, masks)
+    risks = jax.jit(ce_env_risks)(logits, actions, masks)
+    cross_entropy = jax.jit(lambda x, a: irm.per_sample_cross_entropy(x, a).mean())
     for e in range(2):
         rows = np.flatnonzero(np.asarray(env_ids) == e)
-        np.testing.assert_allclose(
-            risks.dw[e] ** 2, irm.ce_penalty_closed_form(logits[rows], actions[rows]), rtol=1e-5
-        )
-        np.testing.assert_allclose(
-            risks.value[e], irm.per_sample_cross_entropy(logits[rows], actions[rows]).mean(), rtol=1e-6
-        )
+        np.testing.assert_allclose(risks.dw[e] ** 2, closed_form(logits[rows], actions[rows]), rtol=1e-5)
+        np.testing.assert_allclose(risks.value[e], cross_entropy(logits[rows], actions[rows]), rtol=1e-6)
     # the penalty is differentiable w.r.t. what the logits depend on (create_graph=True)
-    grad = jax.grad(irm.ce_penalty)(logits, actions)
-    grad_closed = jax.grad(irm.ce_penalty_closed_form)(logits, actions)
+    grad = jax.jit(jax.grad(irm.ce_penalty))(logits, actions)
+    grad_closed = jax.jit(jax.grad(irm.ce_penalty_closed_form))(logits, actions)
     assert np.abs(np.asarray(grad)).max() > 1e-6
     np.testing.assert_allclose(grad, grad_closed, rtol=1e-4, atol=1e-7)
 
@@ -128,7 +125,7 @@ def test_irm_split_estimator_multiplies_the_halves_derivatives():
     np.testing.assert_array_equal(groups.rows[2] + groups.rows[4], groups.env[0])
     np.testing.assert_array_equal(groups.rows[3] + groups.rows[5], groups.env[1])
     assert sorted(np.asarray(groups.rows[2:].sum(axis=1)).tolist()) == [3, 4, 6, 7]
-    ce = ce_env_risks(logits, actions, groups.rows)
+    ce = jax.jit(ce_env_risks)(logits, actions, groups.rows)  # one program, not many small ones
     penalty = irm.penalties(ce.dw, groups)
 
     def half_grad(rows):
@@ -140,7 +137,7 @@ def test_irm_split_estimator_multiplies_the_halves_derivatives():
         want = half_grad(groups.rows[2 + e]) * half_grad(groups.rows[4 + e])
         assert float(penalty[e]) == pytest.approx(want, rel=1e-5)
     np.testing.assert_allclose(
-        irm.env_part(ce.value, groups), ce_env_risks(logits, actions, groups.env).value
+        irm.env_part(ce.value, groups), jax.jit(ce_env_risks)(logits, actions, groups.env).value
     )
     squared = irm.risk_groups(env_ids, 2)
     assert squared.rows.shape == (2, 20)
@@ -203,7 +200,7 @@ def test_valuedice_irm_adds_the_orthogonal_regulariser_inside_the_rescaling():
         actor=state.actor._replace(params=jax.tree.map(lambda p: p + 0.1, state.actor.params))
     )
     batch = balanced_batch(data, 128)
-    (_, actor_loss), metrics = method.losses(
+    (_, actor_loss), metrics = jax.jit(method.losses)(  # one program: op by op takes 20 s more
         state.nu.params, state.actor.params, batch, jax.random.PRNGKey(1), jnp.int32(500)
     )
     assert float(metrics["orth_reg"]) > 1e-3
@@ -276,7 +273,8 @@ def test_orthogonal_regularization_matches_keras_formula():
 
     kernels = [np.asarray(params["params"][f"Dense_{i}"]["kernel"], np.float64) for i in range(3)]
     assert [k.shape for k in kernels] == [(5, 16), (16, 8), (8, 3)]
-    np.testing.assert_allclose(orthogonal_regularization(params, 1e-4), keras(kernels), rtol=1e-5)
+    regulariser = jax.jit(orthogonal_regularization, static_argnums=1)  # one program, not 100 small ones
+    np.testing.assert_allclose(regulariser(params, 1e-4), keras(kernels), rtol=1e-5)
 
     def plain(params):  # the formula left to autodiff, to check the hand-written gradient
         total = 0.0
@@ -286,8 +284,8 @@ def test_orthogonal_regularization_matches_keras_formula():
             total += jnp.sum((gram * (1.0 - jnp.eye(gram.shape[0]))) ** 2)
         return 1e-4 * total
 
-    got = jax.grad(lambda p: 3.0 * orthogonal_regularization(p, 1e-4))(params)
-    want = jax.grad(lambda p: 3.0 * plain(p))(params)
+    got = jax.jit(jax.grad(lambda p: 3.0 * orthogonal_regularization(p, 1e-4)))(params)
+    want = jax.jit(jax.grad(lambda p: 3.0 * plain(p)))(params)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-9)
     # the orthogonal init has (near) zero regulariser wherever K^T K can be diagonal (out <= in)

@@ -1,8 +1,5 @@
 """Clinical users' path: a long table in, per-site action matching out; and a tiny table 2."""
 
-import subprocess
-import sys
-
 import pandas as pd
 
 from icil.data import load_dataset
@@ -10,19 +7,17 @@ from icil.envs.clinical import COVARIATE_NAMES, get_clinical_suite
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.runner import run_grid
+from in_process import run_icil
 
 
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "icil.cli", *args], capture_output=True, text=True)
-
-
-def test_table_to_policy_to_per_site_metrics(tmp_path):
+def test_table_to_policy_to_per_site_metrics(tmp_path, capsys):
     suite = get_clinical_suite(n_patients=60)
     cohorts = suite.cohorts(0)
     table = tmp_path / "stays.csv"
     suite.to_table(cohorts, table)
     out = tmp_path / "data"
-    done = cli(
+    done = run_icil(
+        capsys,
         "collect", "--from-table", str(table), "--covariates", ",".join(COVARIATE_NAMES),
         "--current-prefix", "spurious_", "--test-site", "hospital-3", "--out", str(out),
     )  # fmt: skip
@@ -31,7 +26,8 @@ def test_table_to_policy_to_per_site_metrics(tmp_path):
     train = load_dataset(out / "train").transitions
     assert train.env_names == ("hospital-1", "hospital-2") and train.obs_dim == 47 * 4 + 20
     assert len(train) == len(cohorts.train)
-    done = cli(
+    done = run_icil(
+        capsys,
         "train",
         "--method",
         "bc",
@@ -45,15 +41,17 @@ def test_table_to_policy_to_per_site_metrics(tmp_path):
         str(tmp_path / "p"),
     )
     assert done.returncode == 0, done.stderr
-    done = cli("evaluate", "--policy", str(tmp_path / "p"), "--data", str(out / "test"))
+    done = run_icil(capsys, "evaluate", "--policy", str(tmp_path / "p"), "--data", str(out / "test"))
     assert done.returncode == 0, done.stderr
     scores = pd.read_csv(tmp_path / "p" / "action_matching.csv")
     assert list(scores["env"]) == ["hospital-3", "hospital-3"]
     assert scores[["acc", "auc", "apr"]].apply(lambda c: c.between(0, 1)).all().all()
 
 
-def test_missing_table_is_one_line(tmp_path):
-    done = cli("collect", "--from-table", str(tmp_path / "none.csv"), "--out", str(tmp_path / "d"))
+def test_missing_table_is_one_line(tmp_path, capsys):
+    done = run_icil(
+        capsys, "collect", "--from-table", str(tmp_path / "none.csv"), "--out", str(tmp_path / "d")
+    )
     assert (
         done.returncode == 2 and "none.csv: file not found" in done.stderr and "Traceback" not in done.stderr
     )

@@ -12,11 +12,11 @@ import pandas as pd
 import pytest
 
 from grids import tiny_grid_toml
-from icil.cli import main
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import COLUMNS, ResultsTable
 from icil.experiments.runner import pending_cells, recorded_cell_seconds, run_grid
+from in_process import run_icil
 
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["train0", "test"])
 TIMING = ["wall_s", "train_s", "eval_s", "code_version"]
@@ -33,6 +33,9 @@ def numbers(path: Path) -> pd.DataFrame:
     return pd.read_csv(path).drop(columns=TIMING)
 
 
+# about 45 s here (a reference sweep, then a killed one and its resumption, in processes of their own);
+# CI keeps the truncated-row resumptions (test_paths_and_locks.py) and SIGTERM to a sweep (test_workers.py)
+@pytest.mark.slow
 def test_killed_sweep_resumes_to_the_same_table(tmp_path, grid_file):
     reference = tmp_path / "reference"
     run_grid(load_grid("figure3", file=grid_file), reference)
@@ -254,24 +257,11 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     assert estimates[("bc", 1)] == pytest.approx(bc_cells.median())
     assert all(estimates[("icil", n)] is None for n in grid.n_traj)  # none of its cells in the table
 
-    saved = sys.argv
-    sys.argv = [
-        "icil",
-        "reproduce",
-        "figure3-selected",
-        "--suite",
-        "cartpole",
-        "--out",
-        str(tmp_path),
-        "--plan",
-    ]
-    try:
-        main()
-    except SystemExit as exit_info:
-        assert exit_info.code in (None, 0)
-    finally:
-        sys.argv = saved
-    printed = capsys.readouterr().out
+    done = run_icil(
+        capsys, "reproduce", "figure3-selected", "--suite", "cartpole", "--out", str(tmp_path), "--plan"
+    )
+    assert done.returncode == 0, done.stderr
+    printed = done.stdout
     assert f"to run: cartpole bc N=1 train-val x8 (about {bc_cells.median() / 60:.0f} min)" in printed
     assert "to run: cartpole icil N=20 train-val x8 (no recorded time)" in printed
     assert f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables" in printed

@@ -10,6 +10,7 @@ from icil.algorithms.base import DataSpec
 from icil.collect import collect
 from icil.evaluate import action_match_table, evaluate_policy
 from icil.policy import Policy, from_fit
+from in_process import run_icil
 
 
 def test_collection_is_reproducible_and_well_formed(cartpole_suite, cartpole_data):
@@ -80,12 +81,12 @@ def test_cli_collect_train_evaluate(tmp_path):
     assert (policy / "evaluation.csv").read_text().count("\n") == 5
 
 
-def test_cli_errors_are_one_line(tmp_path):
+def test_cli_errors_are_one_line(tmp_path, capsys):
     done = run_cli(
         "train", "--method", "bc", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "p")
     )
     assert done.returncode == 2
     assert done.stderr.strip().count("\n") == 0 and "manifest.json: file not found" in done.stderr
-    done = run_cli("collect", "--suite", "pong", "--n-traj", "1", "--out", str(tmp_path / "d"))
+    done = run_icil(capsys, "collect", "--suite", "pong", "--n-traj", "1", "--out", str(tmp_path / "d"))
     assert done.returncode == 2 and "unknown suite 'pong'" in done.stderr
     assert "Traceback" not in done.stderr

@@ -21,6 +21,7 @@ from icil.data import Transitions, load_dataset, save_dataset
 from icil.errors import IcilError
 from icil.minari_io import export_minari, import_minari
 from icil.suites import get_suite
+from in_process import run_icil
 
 minari = pytest.importorskip("minari")
 from minari.data_collector import EpisodeBuffer  # noqa: E402  (after the skip: needs minari)
@@ -153,12 +154,12 @@ def test_export_and_import_round_trip(dataset_dir, root, cartpole_data, tmp_path
     assert imported.manifest["minari"]["ids"] == dict(zip(("train0", "train1"), IDS, strict=True))
 
 
-def test_cli_round_trip(dataset_dir, root, cartpole_data, tmp_path):
+def test_cli_round_trip(dataset_dir, root, cartpole_data, tmp_path, capsys, monkeypatch):
     def icil(*args: str) -> subprocess.CompletedProcess:
-        command = [sys.executable, "-m", "icil.cli", *args]
-        return subprocess.run(command, capture_output=True, text=True, cwd=tmp_path)
+        return run_icil(capsys, *args)
 
     # relative paths, as typed at a prompt: minari itself would join a relative root twice
+    monkeypatch.chdir(tmp_path)
     done = icil("export", "ds", "icil/cp", "--to", "minari", "--minari-root", root.name)
     assert done.returncode == 0 and "icil/cp-train1/expert-v0" in done.stdout, done.stderr
     again = icil("export", "ds", "icil/cp", "--to", "minari", "--minari-root", root.name)

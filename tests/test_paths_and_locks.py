@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -128,6 +129,16 @@ def test_reproduce_refuses_an_output_directory_another_sweep_holds(tmp_path):
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2])
 
 
+@pytest.fixture(scope="module")
+def complete_sweep(tmp_path_factory) -> tuple[Path, Path]:
+    """The tiny grid's file and a results root where its sweep has finished (copied by each test)."""
+    root = tmp_path_factory.mktemp("complete")
+    grid_file = root / "grid.toml"
+    grid_file.write_text(TINY_GRID)
+    run_grid(load_grid("figure3", file=grid_file), root / "out")
+    return grid_file, root / "out"
+
+
 @pytest.mark.parametrize(
     "damage",
     [
@@ -137,10 +148,10 @@ TINY_GRID = tiny_grid_toml(n_traj=[1, 2])
     ],
     ids=["partial-line", "few-fields", "status"],
 )
-def test_a_truncated_last_row_is_dropped_and_its_cell_runs_again(damage, tmp_path, caplog):
-    grid_file = tmp_path / "grid.toml"
-    grid_file.write_text(TINY_GRID)
-    (path,) = run_grid(load_grid("figure3", file=grid_file), tmp_path)
+def test_a_truncated_last_row_is_dropped_and_its_cell_runs_again(damage, complete_sweep, tmp_path, caplog):
+    grid_file, finished = complete_sweep
+    shutil.copytree(finished, tmp_path, dirs_exist_ok=True)
+    (path,) = tmp_path.glob("figure3/*/results.csv")
     complete = pd.read_csv(path)
     path.write_text(damage(path.read_text()))
     with caplog.at_level(logging.WARNING):
