@@ -107,18 +107,17 @@ def read_search(root: Path) -> pd.DataFrame:
     return search
 
 
-def _within_run_correlation(runs, x: pd.Series | str, y: str) -> float:
+def _within_run_correlation(runs, x: str, y: str) -> float:
     """Mean over runs of the correlation of ``x`` and ``y`` over the configs (NaN where one is constant)."""
-    values = []
-    for _, run in runs:
-        left = run[x] if isinstance(x, str) else x.loc[run.index]
-        if left.nunique() > 1 and run[y].nunique() > 1:
-            values.append(np.corrcoef(left, run[y])[0, 1])
+    values = [
+        np.corrcoef(run[x], run[y])[0, 1] for _, run in runs if run[x].nunique() > 1 and run[y].nunique() > 1
+    ]
     return float(np.mean(values)) if values else np.nan
 
 
 def cell_summary(cell: pd.DataFrame) -> dict[str, float]:
     """One (suite, N, method) cell: the protocol's choice, the accuracy diagnostic and the oracle."""
+    cell = cell.assign(log_learning_rate=np.log(cell["learning_rate"]))
     runs = cell.groupby("run")
     by_loglik = cell.loc[runs["val_loglik"].idxmax()]
     by_accuracy = cell.sort_values(["heldout_accuracy", "val_loglik"], ascending=False).groupby("run").head(1)
@@ -133,7 +132,7 @@ def cell_summary(cell: pd.DataFrame) -> dict[str, float]:
         "selected_lr_rank": lr_rank.loc[by_loglik.index].mean(),
         "selected_heldout_accuracy": by_loglik["heldout_accuracy"].mean(),
         "best_heldout_accuracy": runs["heldout_accuracy"].max().mean(),
-        "corr_log_lr_val_loglik": _within_run_correlation(runs, np.log(cell["learning_rate"]), "val_loglik"),
+        "corr_log_lr_val_loglik": _within_run_correlation(runs, "log_learning_rate", "val_loglik"),
         "corr_val_loglik_test": _within_run_correlation(runs, "val_loglik", test) if has_test else np.nan,
         "val_loglik_min": cell["val_loglik"].min(),
         "val_loglik_max": cell["val_loglik"].max(),

@@ -3,15 +3,14 @@ before any work; and no command writes outside the output directory it was given
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from grids import tiny_grid_toml
-from icil.cli import main
 from icil.experiments.results_table import COLUMNS
+from in_process import run_icil
 
 GRID = tiny_grid_toml()
 OK_ROW = "figure3,cartpole,bc,1,0,test,45.0,0.05,0.5,,,,3,full,0.1 0.2 0.3,abc123,0.1.0,1.0,0.5,0.5,ok,"
@@ -19,14 +18,8 @@ OK_ROW = "figure3,cartpole,bc,1,0,test,45.0,0.05,0.5,,,,3,full,0.1 0.2 0.3,abc12
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str]:
     """``icil ARGV`` in this process: its exit code and its standard error."""
-    saved = sys.argv
-    sys.argv = ["icil", *argv]
-    try:
-        with pytest.raises(SystemExit) as exit_info:
-            main()
-    finally:
-        sys.argv = saved
-    return exit_info.value.code, capsys.readouterr().err
+    done = run_icil(capsys, *argv)
+    return done.returncode, done.stderr
 
 
 # --------------------------------------------------------------------------- input makers

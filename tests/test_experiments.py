@@ -15,7 +15,7 @@ from grids import tiny_grid_toml
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import COLUMNS, ResultsTable
-from icil.experiments.runner import pending_cells, recorded_cell_seconds, run_grid
+from icil.experiments.runner import run_grid, sweep_plan
 from in_process import run_icil
 
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["train0", "test"])
@@ -247,12 +247,11 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     table.to_csv(copy, index=False)
     written = copy.read_bytes()
     grid = load_grid("figure3-selected", suites=["cartpole"])
-    pending = pending_cells(grid, tmp_path)
+    plan = sweep_plan(grid, tmp_path)
+    pending = [cell for cell, _ in plan]
     in_table = set(zip(table["method"], table["n_traj"], strict=True))
     assert {(c.method, c.n_traj) for c in pending} == {(c.method, c.n_traj) for c in grid.cells()} - in_table
-    estimates = dict(
-        zip(((c.method, c.n_traj) for c in pending), recorded_cell_seconds(tmp_path, pending), strict=True)
-    )
+    estimates = {(cell.method, cell.n_traj): seconds for cell, seconds in plan}
     bc_cells = table[table["method"] == "bc"].groupby("n_traj")["wall_s"].first()
     assert estimates[("bc", 1)] == pytest.approx(bc_cells.median())
     assert all(estimates[("icil", n)] is None for n in grid.n_traj)  # none of its cells in the table

@@ -749,7 +749,8 @@ def reproduce(
         eval_envs=_str_list(eval_envs),
     )
     grid.check_known()
-    _describe_sweep(grid, out, retry_failed, plan)
+    _describe_sweep(grid, out)
+    _describe_pending(grid, out, retry_failed, plan)
     if plan:
         return
     with output_lock(out, wait=wait), sweep_progress(grid.experiment, console) as on_cell:
@@ -773,9 +774,8 @@ def reproduce(
     console.print("figures and reports: " + ", ".join(str(w) for w in written))
 
 
-def _describe_sweep(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
-    """What a sweep will run, before it starts: its cells, runs, updates and selection protocol,
-    what is already in its tables and what the rest may take (each cell, with ``plan``)."""
+def _describe_sweep(grid: Grid, out: Path) -> None:
+    """What a sweep will run, before it starts: its cells, runs, updates and selection protocol."""
     rollouts = "" if grid.experiment.startswith("table2") else f", {grid.episodes} episodes per environment"
     console.print(
         f"{grid.experiment}: {len(grid.cells())} cells x {grid.runs} runs, {grid.steps} updates{rollouts}; "
@@ -788,19 +788,18 @@ def _describe_sweep(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> No
             f"{selection.holdout:.0%} of each training environment's trajectories held out"
             + (", test-env oracle reported (every config rolled out)" if selection.oracle else "")
         )
-    _describe_pending(grid, out, retry_failed, plan)
 
 
 def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
-    from icil.experiments.runner import pending_cells, recorded_cell_seconds
+    """What is already in the sweep's tables and what the rest may take (each cell, with ``plan``)."""
+    from icil.experiments.runner import sweep_plan
 
-    pending = pending_cells(grid, out, retry_failed)
-    estimates = recorded_cell_seconds(out, pending)
+    pending = sweep_plan(grid, out, retry_failed)
     if plan:
-        for cell, seconds in zip(pending, estimates, strict=True):
+        for cell, seconds in pending:
             about = "no recorded time" if seconds is None else f"about {seconds / 60:.0f} min"
             console.print(f"  to run: {cell.label()} ({about})", highlight=False)
-    known = [seconds for seconds in estimates if seconds is not None]
+    known = [seconds for _, seconds in pending if seconds is not None]
     line = f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables, {len(pending)} to run"
     if known:
         line += (

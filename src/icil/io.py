@@ -92,6 +92,11 @@ def write_csv(frame: pd.DataFrame, path: Path) -> None:
     atomic_write(path, frame.to_csv(index=False).encode())
 
 
+def stacked(before: pd.DataFrame | None, rows: pd.DataFrame) -> pd.DataFrame:
+    """``before``'s rows, then ``rows`` (``rows`` alone where there is nothing before)."""
+    return rows if before is None or before.empty else pd.concat([before, rows], ignore_index=True)
+
+
 # --------------------------------------------------------------------------- output paths
 
 

@@ -14,7 +14,7 @@ import pandas as pd
 
 from icil.errors import IcilError
 from icil.experiments.selection import LABELS
-from icil.io import check_name, file_lock, write_csv
+from icil.io import check_name, file_lock, stacked, write_csv
 from icil.metrics import INTERVAL_NAMES
 
 COLUMNS = (
@@ -105,9 +105,7 @@ class ResultsTable:
         moved = current[earlier]
         path = self.path.with_name(SUPERSEDED_FILE)
         before = read_results(path) if path.exists() else None
-        write_csv(
-            moved if before is None or before.empty else pd.concat([before, moved], ignore_index=True), path
-        )
+        write_csv(stacked(before, moved), path)
         log.warning(
             "%s: %d row(s) of an earlier config of %s moved to %s",
             self.path,

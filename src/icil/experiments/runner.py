@@ -35,7 +35,7 @@ from icil.experiments.curves import CURVES_FOLDER, SEARCH_FILE, write_curves_csv
 from icil.experiments.grid import Cell, Grid, experiment_folder
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
 from icil.experiments.suites import experiment_suite
-from icil.io import atomic_write, file_lock, output_lock, resolve_inside, write_csv
+from icil.io import atomic_write, file_lock, output_lock, resolve_inside, stacked, write_csv
 from icil.workers import WorkerProcess, available_cores, cpu_shares
 
 
@@ -219,16 +219,10 @@ def record_search(path: Path, cell: Cell, rows: Sequence[dict[str, Any]]) -> Non
             same_cell = np.logical_and.reduce([current[name] == key[name] for name in KEY_COLUMNS[:-1]])
             earlier = same_cell & ~current["config_hash"].isin(cell.config_hashes())
             if earlier.any():
-                _append_csv(path.with_name(SUPERSEDED_SEARCH_FILE), current[earlier])
+                superseded = path.with_name(SUPERSEDED_SEARCH_FILE)
+                write_csv(stacked(_read_search(superseded), current[earlier]), superseded)
             current = current[~same_cell]
-        write_csv(
-            new if current is None or current.empty else pd.concat([current, new], ignore_index=True), path
-        )
-
-
-def _append_csv(path: Path, rows: pd.DataFrame) -> None:
-    before = _read_search(path)
-    write_csv(rows if before is None or before.empty else pd.concat([before, rows], ignore_index=True), path)
+        write_csv(stacked(current, new), path)
 
 
 def _read_search(path: Path) -> pd.DataFrame | None:
@@ -283,33 +277,24 @@ def _pending(
     return [cell for cell in cells if not _is_done(cell, finished[table_path(out, cell)])]
 
 
-def pending_cells(grid: Grid, out: Path, retry_failed: bool = False) -> list[Cell]:
-    """The cells of ``grid`` that a sweep into ``out`` would run: those not yet in their tables."""
+def sweep_plan(grid: Grid, out: Path, retry_failed: bool = False) -> list[tuple[Cell, float | None]]:
+    """The cells of ``grid`` that a sweep into ``out`` would run (those not yet in their tables),
+    each with the median wall time of its method's cells already in its table (under the same
+    selection rule): what it may cost on the machine that ran those, or None where there are none."""
     cells = grid.cells()
-    return _pending(out, cells, _tables(out, cells), retry_failed)
+    tables = _tables(out, cells)
+    medians = {path: _median_cell_seconds(table.frame) for path, table in tables.items()}
+    return [
+        (cell, medians[table_path(out, cell)].get((cell.method, cell.selection is not None)))
+        for cell in _pending(out, cells, tables, retry_failed)
+    ]
 
 
-def recorded_cell_seconds(out: Path, cells: Sequence[Cell]) -> list[float | None]:
-    """Per cell, the median wall time of the cells of the same method (and the same selection
-    rule) already in its table under ``out``: what the cell may cost on the machine that ran
-    those, or None where its table has none."""
-    times: dict[tuple[Path, str, bool], float | None] = {}
-    frames = {path: table.frame for path, table in _tables(out, cells).items()}
-    estimates = []
-    for cell in cells:
-        path = table_path(out, cell)
-        key = (path, cell.method, cell.selection is not None)
-        if key not in times:
-            frame = frames[path]
-            mine = frame[
-                (frame["method"] == cell.method)
-                & (frame["status"] == "ok")
-                & ((frame["selection"] != "paper") == (cell.selection is not None))
-            ]
-            per_cell = mine.groupby(list(KEY_COLUMNS))["wall_s"].first()
-            times[key] = float(per_cell.median()) if len(per_cell) else None
-        estimates.append(times[key])
-    return estimates
+def _median_cell_seconds(frame: pd.DataFrame) -> dict[tuple[str, bool], float]:
+    """(method, selected?) -> the median wall time of the table's finished cells of that kind."""
+    ok = frame[frame["status"] == "ok"].assign(selected=lambda rows: rows["selection"] != "paper")
+    per_cell = ok.groupby([*KEY_COLUMNS, "selected"])["wall_s"].first()
+    return per_cell.groupby(["method", "selected"]).median().to_dict()
 
 
 def run_grid(
