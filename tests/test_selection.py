@@ -19,11 +19,12 @@ import pytest
 from grids import tiny_grid_toml
 from icil.algorithms import METHODS, get_method
 from icil.errors import IcilError
+from icil.experiments import selection
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import COLUMNS, KEY_COLUMNS, read_results
 from icil.experiments.runner import SUPERSEDED_SEARCH_FILE, record_search, run_grid
-from icil.experiments.selection import pick, search_cell, split_holdout
+from icil.experiments.selection import FIT_FILE, fit_search, pick, search_cell, split_holdout
 from icil.experiments.suites import demonstrations
 from icil.suites import ControlSuite, get_suite
 
@@ -250,6 +251,39 @@ def test_selection_takes_the_argmax_of_held_out_loglik_and_never_reads_the_test_
     assert factors[0] != factors[1]
 
 
+def test_a_stopped_selection_cell_resumes_from_its_saved_configs_with_the_same_numbers(
+    tmp_path, capsys, monkeypatch
+):
+    import jax
+
+    (cell,) = tiny_grid(tmp_path).cells()
+    suite = get_suite("cartpole")
+    datasets = [demonstrations(suite, 5, run) for run in range(2)]
+    saved = tmp_path / "partial"
+    first = fit_search(cell, suite, datasets, saved)
+    (saved / "config_1" / FIT_FILE).unlink()  # stopped while saving its second config
+    capsys.readouterr()
+    again = fit_search(cell, suite, datasets, saved)
+    lines = capsys.readouterr().out.splitlines()
+    assert f"config 1/2 restored from {saved / 'config_0'}" in lines[0]
+    assert "config 2/2 trained in" in lines[1]
+    assert again.selected.tolist() == first.selected.tolist()
+    for before, after in zip(first.fits, again.fits, strict=True):
+        for name in ("val_loglik", "train_accuracy", "heldout_accuracy"):
+            np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
+        assert after.history == before.history and after.overrides == before.overrides
+        for old, new in zip(
+            jax.tree.leaves(before.policy.params), jax.tree.leaves(after.policy.params), strict=True
+        ):
+            np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
+    # both saved now: nothing trains; another cell (another hash) does not read them
+    monkeypatch.setattr(selection, "train_config", lambda *a: pytest.fail("a saved config was trained again"))
+    assert fit_search(cell, suite, datasets, saved).selected.tolist() == first.selected.tolist()
+    other = dataclasses.replace(cell, selection=dataclasses.replace(cell.selection, seed=1))
+    with pytest.raises(pytest.fail.Exception, match="trained again"):
+        fit_search(other, suite, datasets, saved)
+
+
 # --------------------------------------------------------------------------- a sweep
 
 
@@ -286,6 +320,7 @@ def test_a_selection_sweep_writes_its_rows_search_configs_and_curves(sweep):
     history = curves["fits"][0]["history"]
     assert history[-1]["step"] == 40 and len(history[-1]["loss"]) == 2  # per chunk, per run
     assert len(curves["fits"][1]["final"]["heldout_accuracy"]) == 2
+    assert not (table.parent / "partial").exists()  # the saved configs go once the cell is in the table
 
 
 def test_a_resumed_selection_sweep_keeps_its_record_and_the_report_draws_it(sweep):

@@ -14,10 +14,12 @@ cell's training curves: ``curves/<config_hash>.json`` (with the cell's config) a
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import os
+import shutil
 import subprocess
 import time
 import traceback
@@ -66,8 +68,9 @@ class CellOutput(NamedTuple):
     """A selection cell's ``record`` (for configs.json) and ``rows`` (for search.csv)."""
 
 
-def run_cell(cell: Cell) -> CellOutput:
-    """Train and evaluate one cell; never raises (a failure becomes a ``failed`` row)."""
+def run_cell(cell: Cell, saved: Path | None = None) -> CellOutput:
+    """Train and evaluate one cell; never raises (a failure becomes a ``failed`` row). A selection
+    cell keeps each trained config in ``saved`` and resumes from those found there."""
     started = time.perf_counter()
     base = {
         "experiment": cell.experiment,
@@ -83,7 +86,7 @@ def run_cell(cell: Cell) -> CellOutput:
         "val_loglik": math.nan,
     }
     try:
-        rows, train_s, curves, search = _train_and_evaluate(cell)
+        rows, train_s, curves, search = _train_and_evaluate(cell, saved)
         if any(not np.isfinite(row.get("return", 0.0)) for row in rows):
             raise IcilError("evaluation returned non-finite returns")
     except Exception as error:  # a failed cell is recorded, and the sweep goes on
@@ -109,7 +112,7 @@ Trained = tuple[list[dict[str, Any]], float, list[dict[str, Any]] | None, dict[s
 """A cell's rows (without the shared columns), training seconds, curves and search record."""
 
 
-def _train_and_evaluate(cell: Cell) -> Trained:
+def _train_and_evaluate(cell: Cell, saved: Path | None) -> Trained:
     """Train ``cell``'s method on its suite's data and score it, whichever suite it is."""
     from icil.algorithms import build_method, fit
     from icil.algorithms.base import DataSpec
@@ -121,7 +124,7 @@ def _train_and_evaluate(cell: Cell) -> Trained:
     if reference is not None:
         return reference, 0.0, None, None
     if cell.selection is not None:
-        searched = suite.search(cell)
+        searched = suite.search(cell, saved)
         search = {"record": searched.outcome.record(cell), "rows": searched.outcome.search_rows()}
         return searched.rows, searched.train_s, searched.outcome.curves(), search
     seeds = list(range(cell.runs))
@@ -253,6 +256,23 @@ def _read_configs(path: Path) -> dict[str, Any]:
     return configs
 
 
+PARTIAL_FOLDER = "partial"
+"""Beside a results table: ``partial/<config_hash>/``, the configs a selection cell has trained so
+far; removed once the cell's rows are in the table."""
+
+
+def partial_folder(out: Path, cell: Cell) -> Path:
+    """Where a sweep into ``out`` keeps ``cell``'s trained configs until the cell is done."""
+    return resolve_inside(table_path(out, cell).parent, PARTIAL_FOLDER, cell.config_hash())
+
+
+def _remove_partial(folder: Path) -> None:
+    """A done cell's saved configs, and the ``partial`` folder once no cell has any."""
+    shutil.rmtree(folder, ignore_errors=True)
+    with contextlib.suppress(OSError):  # another cell's configs are still there
+        folder.parent.rmdir()
+
+
 def table_path(out: Path, cell: Cell) -> Path:
     """``OUT/<experiment folder>/[<variant>-k<k>/]<suite>/results.csv``: a grid variant's table is
     its own; the experiment's folder is its name, or ``EXPERIMENT_FOLDERS``' (table 2's)."""
@@ -336,7 +356,7 @@ def _run_grid_locked(
     tables = _tables(out, cells)
     pending = _pending(out, cells, tables, retry_failed)
     runners = {
-        "local": functools.partial(_run_local, jobs=jobs),
+        "local": functools.partial(_run_local, saved=functools.partial(partial_folder, out), jobs=jobs),
         "ray": functools.partial(_run_ray, address=address),
     }
     for done, (cell, output) in enumerate(runners[backend](pending), start=1):
@@ -349,6 +369,8 @@ def _run_grid_locked(
         tables[path].append(output.rows, earlier_hashes=cell.config_hashes())
         searches = {cell.config_hash(): output.search["record"]} if output.search else None
         record_configs(path.with_name(CONFIGS_FILE), [cell], searches)
+        if output.rows[0]["status"] == "ok":  # a failed cell keeps them for --retry-failed
+            _remove_partial(partial_folder(out, cell))
         if on_cell is not None:
             on_cell(cell, [r for r in output.rows if r["selection"] != "oracle"], done, len(pending))
     for table in tables.values():
@@ -374,11 +396,14 @@ def _in_grid_order(frame: pd.DataFrame, cells: Sequence[Cell]) -> pd.DataFrame:
 CELL_WORKER = "icil.experiments.cell_worker"
 
 
-def _run_local(cells: Sequence[Cell], jobs: int) -> Iterator[tuple[Cell, CellOutput]]:
-    """Cells in this process (``jobs == 1``), or ``jobs`` at a time in worker processes."""
+def _run_local(
+    cells: Sequence[Cell], saved: Callable[[Cell], Path], jobs: int
+) -> Iterator[tuple[Cell, CellOutput]]:
+    """Cells in this process (``jobs == 1``), or ``jobs`` at a time in worker processes; a
+    selection cell keeps its trained configs in ``saved(cell)``."""
     if jobs == 1 or len(cells) <= 1:
         for cell in cells:
-            yield cell, run_cell(cell)
+            yield cell, run_cell(cell, saved(cell))
         return
     cores = str(max(1, available_cores() // jobs))
     workers = [
@@ -390,14 +415,14 @@ def _run_local(cells: Sequence[Cell], jobs: int) -> Iterator[tuple[Cell, CellOut
         queue = list(reversed(cells))
         for worker in workers:
             busy[worker] = queue.pop()
-            worker.send(busy[worker])
+            worker.send((busy[worker], saved(busy[worker])))
         while busy:
             for worker in wait(list(busy)):
                 cell = busy.pop(worker)
                 yield cell, worker.recv()
                 if queue:
                     busy[worker] = queue.pop()
-                    worker.send(busy[worker])
+                    worker.send((busy[worker], saved(busy[worker])))
     finally:
         for worker in workers:  # a worker still busy here was interrupted: its cell is not wanted
             worker.stop(timeout=0 if worker in busy else 10)
@@ -417,7 +442,8 @@ def _run_ray(cells: Sequence[Cell], address: str | None) -> Iterator[tuple[Cell,
         else:
             ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
     try:
-        # each task gets one core's share, like a local job
+        # each task gets one core's share, like a local job; a cluster's nodes need not share
+        # the sweep's disk, so a Ray cell keeps no partial configs
         remote = ray.remote(num_cpus=1, runtime_env={"env_vars": {"ICIL_CORES": "1"}})(run_cell)
         futures = {remote.remote(cell): cell for cell in cells}
         # Yield in grid order so a table is the same whichever cell finishes first.

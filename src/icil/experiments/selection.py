@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -25,6 +28,7 @@ import pandas as pd
 
 from icil.data import Transitions
 from icil.errors import IcilError
+from icil.io import atomic_write
 
 if TYPE_CHECKING:
     from icil.experiments.grid import Cell
@@ -370,10 +374,17 @@ class SearchFits(NamedTuple):
     train_s: float
 
 
-def fit_search(cell: Cell, suite: Any, datasets: Sequence[Transitions]) -> SearchFits:
+def fit_search(
+    cell: Cell, suite: Any, datasets: Sequence[Transitions], saved: Path | None = None
+) -> SearchFits:
     """Train ``cell``'s searched configs on each run's training split and select per run on the
     held-out split (never on a test environment). ``datasets[r]`` is run ``r``'s training data;
-    ``suite`` (its ``to_json``) is recorded in each policy."""
+    ``suite`` (its ``to_json``) is recorded in each policy.
+
+    With ``saved`` (a folder of this cell's alone), each trained config is kept there as it
+    finishes and a config found there is read back instead of trained: a cell stopped after
+    some of its configs (an hour's work for ICIL) resumes from the next one, with the same numbers.
+    """
     started = time.perf_counter()
     selection = cell.selection
     # The split depends on the grid seed and the run alone: every method holds out the same trajectories.
@@ -382,33 +393,101 @@ def fit_search(cell: Cell, suite: Any, datasets: Sequence[Transitions]) -> Searc
     configs = selection.configs(cell.learner)
     fits = []
     for index, overrides in enumerate(configs):
+        folder = None if saved is None else saved / f"config_{index}"
+        restored = load_config_fit(folder, cell, index, overrides)
+        if restored is not None:
+            fits.append(restored)
+            _report_config(cell, restored, len(configs), f"restored from {folder}")
+            continue
         config_started = time.perf_counter()
         fits.append(train_config(cell, index, overrides, train, heldout, suite))
-        _report_config(cell, fits[-1], len(configs), time.perf_counter() - config_started)
+        if folder is not None:
+            save_config_fit(folder, cell, fits[-1])
+        _report_config(
+            cell, fits[-1], len(configs), f"trained in {time.perf_counter() - config_started:.0f} s"
+        )
     selected = pick(np.stack([f.val_loglik for f in fits]))
     counts = [d.env_counts().tolist() for d in heldout]
     return SearchFits(fits, selected, counts, time.perf_counter() - started)
 
 
-def _report_config(cell: Cell, fit: ConfigFit, n_configs: int, seconds: float) -> None:
-    """A line per trained config: a selection cell trains ``n_configs`` of them and can take an hour.
+FIT_FILE = "fit.json"
+"""In a saved config's folder, beside its policy: its scores and curves; written last, so a
+folder without it is an unfinished save."""
+POLICY_FOLDER = "policy"
+
+
+def save_config_fit(folder: Path, cell: Cell, fit: ConfigFit) -> None:
+    """Keep one trained config in ``folder``: its policy, then its scores and curves. A diverged
+    config (non-finite parameters, which a policy file refuses) is not kept: it trains again."""
+    if folder.exists():
+        shutil.rmtree(folder)  # an unfinished save of this config
+    try:
+        fit.policy.save(folder / POLICY_FOLDER)
+    except IcilError:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    record = {
+        "config_hash": cell.config_hash(),
+        "config_id": fit.config_id,
+        "overrides": fit.overrides,
+        "history": fit.history,
+        "val_loglik": fit.val_loglik.tolist(),
+        "train_accuracy": fit.train_accuracy.tolist(),
+        "heldout_accuracy": fit.heldout_accuracy.tolist(),
+    }
+    # Python's json writes and reads NaN, so a restored config is the trained one to the bit
+    atomic_write(folder / FIT_FILE, (json.dumps(record, sort_keys=True) + "\n").encode())
+
+
+def load_config_fit(
+    folder: Path | None, cell: Cell, config_id: int, overrides: dict[str, Any]
+) -> ConfigFit | None:
+    """The config saved in ``folder`` by ``save_config_fit``; None where there is none, where the
+    save is unfinished, or where it is another cell's or config's (then it is trained again)."""
+    from icil.policy import Policy
+
+    if folder is None or not (folder / FIT_FILE).is_file():
+        return None
+    try:
+        record = json.loads((folder / FIT_FILE).read_text())
+        saved_as = (record["config_hash"], record["config_id"], record["overrides"])
+        if saved_as != (cell.config_hash(), config_id, overrides):
+            return None
+        policy = Policy.load(folder / POLICY_FOLDER)
+        scores = [
+            np.asarray(record[k], dtype=np.float64)
+            for k in ("val_loglik", "train_accuracy", "heldout_accuracy")
+        ]
+        history = record["history"]
+    except (OSError, ValueError, KeyError, TypeError, IcilError):
+        return None  # unreadable: trained again, and saved over
+    val_loglik, train_accuracy, heldout_accuracy = scores
+    return ConfigFit(config_id, overrides, policy, history, val_loglik, train_accuracy, heldout_accuracy)
+
+
+def _report_config(cell: Cell, fit: ConfigFit, n_configs: int, how: str) -> None:
+    """A line per config: a selection cell trains ``n_configs`` of them and can take an hour.
     Printed to stdout, which a sweep's progress bar (or a worker's inherited log) shows as it comes."""
     print(
-        f"  {cell.label()}: config {fit.config_id + 1}/{n_configs} trained in {seconds:.0f} s, "
+        f"  {cell.label()}: config {fit.config_id + 1}/{n_configs} {how}, "
         f"held-out log-lik {np.mean(fit.val_loglik):.3f}, accuracy {np.mean(fit.heldout_accuracy):.3f}",
         flush=True,
     )
 
 
-def search_cell(cell: Cell, suite: ControlSuite, datasets: Sequence[Transitions]) -> SearchOutcome:
+def search_cell(
+    cell: Cell, suite: ControlSuite, datasets: Sequence[Transitions], saved: Path | None = None
+) -> SearchOutcome:
     """Train ``cell``'s searched configs on each run's training split, select per run on the held-out
     split, and evaluate the selected policies (and, with ``oracle``, every config) in the cell's
-    evaluation environments. ``datasets[r]`` is run ``r``'s demonstrations."""
+    evaluation environments. ``datasets[r]`` is run ``r``'s demonstrations; ``saved`` as in
+    ``fit_search``."""
     if cell.selection.oracle and TEST_ENV not in cell.eval_envs:
         raise IcilError(
             f"the test-environment oracle needs '{TEST_ENV}' in eval_envs; add it, or oracle = false"
         )
-    fits, selected, counts, train_s = fit_search(cell, suite, datasets)
+    fits, selected, counts, train_s = fit_search(cell, suite, datasets, saved)
     rows, oracle, test_return = evaluate_search(cell, suite, fits, selected)
     return SearchOutcome(rows, fits, selected, oracle, test_return, counts, train_s)
 

@@ -13,6 +13,7 @@ import functools
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -79,8 +80,9 @@ class ExperimentSuite(ABC):
         """The rows of a reference method's cell; None where the cell's method is learnt."""
         return None
 
-    def search(self, cell: Cell) -> Searched:
-        """Model selection in ``cell``; refused in one line where the suite does not support it."""
+    def search(self, cell: Cell, saved: Path | None = None) -> Searched:
+        """Model selection in ``cell`` (its trained configs kept in ``saved``, as ``fit_search``
+        does); refused in one line where the suite does not support it."""
         raise IcilError(f"model selection runs on the control suites; {cell.suite} is {self.kind}")
 
 
@@ -116,11 +118,11 @@ class ControlExperiment(ExperimentSuite):
 
         return rollout_rows(evaluate_policy(policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes))
 
-    def search(self, cell: Cell) -> Searched:
+    def search(self, cell: Cell, saved: Path | None = None) -> Searched:
         started = time.perf_counter()
         datasets = self.training_data(cell)
         collected = time.perf_counter() - started
-        outcome = search_cell(cell, self.suite, datasets)
+        outcome = search_cell(cell, self.suite, datasets, saved)
         return Searched(rollout_rows(outcome.rows), outcome, collected + outcome.train_s)
 
 
@@ -219,7 +221,7 @@ class ClinicalExperiment(ExperimentSuite):
             return None
         return clinical_rows(table2.ceiling_rows(self.suite, self.cohorts(cell)))
 
-    def search(self, cell: Cell) -> Searched:
+    def search(self, cell: Cell, saved: Path | None = None) -> Searched:
         """Model selection on each training hospital's held-out stays (``selection.holdout`` of
         them); the held-out hospital is scored, never used to select."""
         if cell.selection.oracle:
@@ -229,7 +231,7 @@ class ClinicalExperiment(ExperimentSuite):
         started = time.perf_counter()
         data = self.cohorts(cell)
         collected = time.perf_counter() - started
-        fits, selected, counts, train_s = fit_search(cell, self.suite, [d.train for d in data])
+        fits, selected, counts, train_s = fit_search(cell, self.suite, [d.train for d in data], saved)
         rows = []
         for run, config in enumerate(selected.tolist()):
             fit = fits[config]
