@@ -132,7 +132,8 @@ def test_a_policy_on_frames_saves_loads_and_acts(demos, tmp_path):
 
 def test_rcal_on_frames_takes_a_few_updates(demos):
     rcal = build_method("rcal-irm", DataSpec.of(demos), {"steps": 3, "batch_size": 16})
-    result = fit(rcal, [demos], seeds=[0], chunk_steps=3)
+    result = fit(rcal, [demos], seeds=[0], chunk_steps=1)  # one update compiled, run 3 times
+    assert [h["step"] for h in result.history] == [1, 2, 3]
     assert np.isfinite(result.history[-1]["loss"]).all()
 
 
@@ -196,7 +197,8 @@ def test_valuedice_on_frames_takes_a_few_updates(demos, name):
     with pytest.raises(IcilError, match="normalize_states is for vector states"):
         build_method(name, spec, {"normalize_states": True})
     method = build_method(name, spec, {"steps": 3, "batch_size": 8})
-    result = fit(method, [demos], seeds=[0], chunk_steps=3)
+    # a chunk of frame updates is unrolled (``frame_block``): one update compiled, run 3 times
+    result = fit(method, [demos], seeds=[0], chunk_steps=1)
     last = result.history[-1]
     assert all(np.isfinite(last[key]).all() for key in ("loss", "actor_loss", "gradient_penalty"))
     assert last["gradient_penalty"][0] > 0  # the penalty sees the pixels' gradient, not a constant
@@ -291,7 +293,7 @@ n_spurious = [0]
 ablations = ["full"]
 runs = 1
 episodes = 2
-steps = 10
+steps = 2
 eval_envs = ["test", "train0"]
 
 [suite_options]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,21 +83,22 @@ def term_gradients(method: ICIL, data: Transitions) -> tuple[dict, dict]:
     state = method.init(jax.random.PRNGKey(0))
     # A non-trivial energy model so that L_energy has a gradient.
     energy = jax.tree.map(lambda p: p + 0.3, state.energy.model.params)
-    batch = batch_of(data)
+    key = jax.random.PRNGKey(1)
+    grads = gradient_program(method.config, method.spec)(state.nets.params, energy, batch_of(data), key)
+    return grads, state.nets.params
 
-    names = list(method.loss_terms(state.nets.params, energy, batch, jax.random.PRNGKey(1))[0])
+
+@functools.lru_cache
+def gradient_program(config: ICILConfig, spec: DataSpec):
+    """One compiled program per config (and batch shape) for every test that asks for the terms'
+    gradients: a single backward pass over all terms (jacrev of the dict of terms)."""
+    method = ICIL(config, spec)
 
     @jax.jit
-    def grads(nets):
-        # One vmapped backward pass over the terms (jacrev), not one per term: compiles faster.
-        def stacked(n):
-            terms = method.loss_terms(n, energy, batch, jax.random.PRNGKey(1))[0]
-            return jnp.stack([terms[k] for k in names])
+    def grads(nets, energy, batch, key):
+        return jax.jacrev(lambda n: method.loss_terms(n, energy, batch, key)[0])(nets)
 
-        jacobian = jax.jacrev(stacked)(nets)
-        return {k: jax.tree.map(lambda leaf, i=i: leaf[i], jacobian) for i, k in enumerate(names)}
-
-    return grads(state.nets.params), state.nets.params
+    return grads
 
 
 def nonzero_groups(grad: dict) -> set[str]:
@@ -148,14 +151,15 @@ def test_mine_ascends_while_encoders_descend(data) -> None:
     assert estimate(stepped({"phi", "mu"})) < before
 
 
-# each switch compiles its own update (about 12 s); CI checks two, `-m slow` the other two
+# each switch compiles its own update (about 12 s); CI checks L_dyn's (the one whose removal also
+# leaves L_energy passing through untrained networks), `-m slow` the other three
 @pytest.mark.parametrize(
     ("switch", "term"),
     [
         pytest.param("use_inv", "inv", marks=pytest.mark.slow),
         ("use_dyn", "dyn"),
         pytest.param("use_mi", "mi", marks=pytest.mark.slow),
-        ("use_energy", "energy"),
+        pytest.param("use_energy", "energy", marks=pytest.mark.slow),
     ],
 )
 def test_ablation_switches_remove_a_terms_gradient(data, switch, term) -> None:
@@ -173,15 +177,12 @@ def test_update_steps_every_group_with_the_sum_of_its_terms(data, quirks) -> Non
     batch = batch_of(data)
     key = jax.random.PRNGKey(3)
 
-    @jax.jit
-    def update_and_reference(state):
-        new, metrics = method.update(state, batch, key, jnp.int32(0))
-        grads = jax.grad(
-            lambda n: sum(method.loss_terms(n, state.energy.model.params, batch, key)[0].values())
-        )(state.nets.params)
-        return new, metrics, grads
-
-    new, metrics, grads = update_and_reference(state)
+    new, metrics = jax.jit(method.update)(state, batch, key, jnp.int32(0))
+    # the gradient of the summed terms: the sum of each term's (the routing tests' compiled program)
+    per_term = gradient_program(method.config, method.spec)(
+        state.nets.params, state.energy.model.params, batch, key
+    )
+    grads = jax.tree.map(lambda *terms: sum(terms), *per_term.values())
     single, _ = optax.adam(method.config.learning_rate).update(grads, optax.adam(1e-3).init(grads))
     steps = 2.0 if quirks == "official" else 1.0
     for group in GROUPS:

@@ -64,19 +64,27 @@ def run_cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "icil.cli", *args], capture_output=True, text=True, cwd=cwd)
 
 
-def test_cli_collect_train_evaluate(tmp_path):
+def test_cli_collect_train_evaluate(tmp_path, capsys):
+    """The command in its own process (the entry point a user types), then the rest in this one."""
     data, policy = tmp_path / "data", tmp_path / "policy"
-    assert (
-        run_cli(
-            "collect", "--suite", "cartpole", "--n-traj", "1", "--seed", "3", "--out", str(data)
-        ).returncode
-        == 0
-    )
-    done = run_cli(
-        "train", "--method", "bc", "--data", str(data), "--seeds", "2", "--steps", "100", "--out", str(policy)
-    )
+    done = run_cli("collect", "--suite", "cartpole", "--n-traj", "1", "--seed", "3", "--out", str(data))
     assert done.returncode == 0, done.stderr
-    done = run_cli("evaluate", "--policy", str(policy), "--episodes", "3")
+    args = (
+        "train",
+        "--method",
+        "bc",
+        "--data",
+        str(data),
+        "--seeds",
+        "2",
+        "--steps",
+        "100",
+        "--out",
+        str(policy),
+    )
+    done = run_icil(capsys, *args)
+    assert done.returncode == 0, done.stderr
+    done = run_icil(capsys, "evaluate", "--policy", str(policy), "--episodes", "3")
     assert done.returncode == 0, done.stderr
     assert (policy / "evaluation.csv").read_text().count("\n") == 5
 
