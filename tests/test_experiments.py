@@ -15,7 +15,8 @@ from grids import tiny_grid_toml
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import COLUMNS, ResultsTable
-from icil.experiments.runner import run_grid, sweep_plan
+from icil.experiments.runner import partial_folder, run_grid, saved_configs, sweep_plan
+from icil.experiments.selection import FIT_FILE
 from in_process import run_icil
 
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["train0", "test"])
@@ -266,6 +267,21 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     assert f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables" in printed
     assert copy.read_bytes() == written  # a plan runs nothing and writes nothing
     assert sorted(p.name for p in copy.parent.iterdir()) == ["results.csv"]
+    # a cell stopped part way: the plan says how many of its configs a rerun reads back
+    icil_cell = next(c for c in pending if c.method == "icil" and c.n_traj == 20)
+    for config in (0, 1, 2):
+        saved = partial_folder(tmp_path, icil_cell) / f"config_{config}" / FIT_FILE
+        saved.parent.mkdir(parents=True)
+        saved.write_text("{}")
+    (saved.parent.parent / "config_3").mkdir()  # a save cut short: not counted
+    assert saved_configs(tmp_path, icil_cell) == 3
+    printed = run_icil(
+        capsys, "reproduce", "figure3-selected", "--suite", "cartpole", "--out", str(tmp_path), "--plan"
+    ).stdout
+    line = (
+        "to run: cartpole icil N=20 train-val x8 (no recorded time; 3 of 8 configs kept from a stopped sweep)"
+    )
+    assert line in " ".join(printed.split())
 
 
 def test_the_report_names_the_methods_that_do_not_fit_their_training_environment(tmp_path):

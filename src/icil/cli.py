@@ -792,12 +792,15 @@ def _describe_sweep(grid: Grid, out: Path) -> None:
 
 def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
     """What is already in the sweep's tables and what the rest may take (each cell, with ``plan``)."""
-    from icil.experiments.runner import sweep_plan
+    from icil.experiments.runner import saved_configs, sweep_plan
 
     pending = sweep_plan(grid, out, retry_failed)
     if plan:
         for cell, seconds in pending:
             about = "no recorded time" if seconds is None else f"about {seconds / 60:.0f} min"
+            saved = saved_configs(out, cell) if cell.selection is not None else 0
+            if saved:
+                about += f"; {saved} of {cell.selection.n_configs} configs kept from a stopped sweep"
             console.print(f"  to run: {cell.label()} ({about})", highlight=False)
     known = [seconds for _, seconds in pending if seconds is not None]
     line = f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables, {len(pending)} to run"

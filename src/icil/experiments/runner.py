@@ -266,6 +266,12 @@ def partial_folder(out: Path, cell: Cell) -> Path:
     return resolve_inside(table_path(out, cell).parent, PARTIAL_FOLDER, cell.config_hash())
 
 
+def saved_configs(out: Path, cell: Cell) -> int:
+    """How many of ``cell``'s configs a stopped sweep into ``out`` has kept (``partial_folder``)."""
+    folder = partial_folder(out, cell)
+    return sum(1 for fit in folder.glob("config_*/fit.json")) if folder.is_dir() else 0
+
+
 def _remove_partial(folder: Path) -> None:
     """A done cell's saved configs, and the ``partial`` folder once no cell has any."""
     shutil.rmtree(folder, ignore_errors=True)
