@@ -411,7 +411,7 @@ def fit_search(
     return SearchFits(fits, selected, counts, time.perf_counter() - started)
 
 
-FIT_FILE = "fit.json"  # the runner counts a cell's saved configs by it
+FIT_FILE = "fit.json"
 """In a saved config's folder, beside its policy: its scores and curves; written last, so a
 folder without it is an unfinished save."""
 POLICY_FOLDER = "policy"
