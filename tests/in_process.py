@@ -24,3 +24,8 @@ def run_icil(capsys, *args: str) -> subprocess.CompletedProcess:
         sys.argv = saved
     captured = capsys.readouterr()
     return subprocess.CompletedProcess(["icil", *args], code, captured.out, captured.err)
+
+
+def run_icil_process(*args: str, cwd: str | None = None) -> subprocess.CompletedProcess:
+    """``icil ARGS`` in a process of its own, where the process boundary is what a test checks."""
+    return subprocess.run([sys.executable, "-m", "icil.cli", *args], capture_output=True, text=True, cwd=cwd)

@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -32,7 +30,7 @@ from icil.errors import IcilError
 from icil.policy import Policy, from_fit
 from icil.suites import get_suite
 from icil.tabular import transitions_from_table
-from in_process import run_icil
+from in_process import run_icil, run_icil_process
 
 TABLE_OPTIONS = {"covariates": ["x1", "x2"], "current_covariates": ["s"], "history": 2, "test_site": "C"}
 
@@ -514,10 +512,6 @@ def test_history_longer_than_a_stay_is_zero_padded() -> None:
 # --------------------------------------------------------------------------- through the command line
 
 
-def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "icil.cli", *args], capture_output=True, text=True)
-
-
 # one case in its own process (the exit code a shell sees), the others in this one
 @pytest.mark.parametrize(
     "write, args, expected, own_process",
@@ -559,7 +553,7 @@ def test_cli_exit_code_and_one_line(inputs: Path, write, args, expected, own_pro
         "table": inputs / "stays.csv",
     }
     argv = [arg.format(**paths) for arg in args]
-    done = run_cli(*argv) if own_process else run_icil(capsys, *argv)
+    done = run_icil_process(*argv) if own_process else run_icil(capsys, *argv)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and expected in lines[0], done.stderr
     assert snapshot(inputs) == before and not (inputs / "out").exists()

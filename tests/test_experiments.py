@@ -16,7 +16,7 @@ from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import COLUMNS, ResultsTable
 from icil.experiments.runner import partial_folder, run_grid, saved_configs, sweep_plan
-from icil.experiments.selection import FIT_FILE
+from icil.experiments.selection import FIT_FILE, config_folder
 from in_process import run_icil
 
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["train0", "test"])
@@ -270,7 +270,7 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     # a cell stopped part way: the plan says how many of its configs a rerun reads back
     icil_cell = next(c for c in pending if c.method == "icil" and c.n_traj == 20)
     for config in (0, 1, 2):
-        saved = partial_folder(tmp_path, icil_cell) / f"config_{config}" / FIT_FILE
+        saved = config_folder(partial_folder(tmp_path, icil_cell), config) / FIT_FILE
         saved.parent.mkdir(parents=True)
         saved.write_text("{}")
     (saved.parent.parent / "config_3").mkdir()  # a save cut short: not counted

@@ -1,8 +1,5 @@
 """End to end on real data: the shipped CartPole expert, 2 trajectories per training environment."""
 
-import subprocess
-import sys
-
 import numpy as np
 
 from icil.algorithms import build_method, fit
@@ -10,7 +7,7 @@ from icil.algorithms.base import DataSpec
 from icil.collect import collect
 from icil.evaluate import action_match_table, evaluate_policy
 from icil.policy import Policy, from_fit
-from in_process import run_icil
+from in_process import run_icil, run_icil_process
 
 
 def test_collection_is_reproducible_and_well_formed(cartpole_suite, cartpole_data):
@@ -60,14 +57,12 @@ def test_bc_trains_saves_and_evaluates(tmp_path, cartpole_suite, cartpole_data):
     assert (matching["acc"] > 0.7).all() and set(matching.columns) >= {"acc", "auc", "apr"}
 
 
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "icil.cli", *args], capture_output=True, text=True, cwd=cwd)
-
-
 def test_cli_collect_train_evaluate(tmp_path, capsys):
     """The command in its own process (the entry point a user types), then the rest in this one."""
     data, policy = tmp_path / "data", tmp_path / "policy"
-    done = run_cli("collect", "--suite", "cartpole", "--n-traj", "1", "--seed", "3", "--out", str(data))
+    done = run_icil_process(
+        "collect", "--suite", "cartpole", "--n-traj", "1", "--seed", "3", "--out", str(data)
+    )
     assert done.returncode == 0, done.stderr
     args = (
         "train",
@@ -90,7 +85,7 @@ def test_cli_collect_train_evaluate(tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
-    done = run_cli(
+    done = run_icil_process(
         "train", "--method", "bc", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "p")
     )
     assert done.returncode == 2

@@ -6,9 +6,9 @@ and writes Minari datasets only under a temporary root.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -155,8 +155,7 @@ def test_export_and_import_round_trip(dataset_dir, root, cartpole_data, tmp_path
 
 
 def test_cli_round_trip(dataset_dir, root, cartpole_data, tmp_path, capsys, monkeypatch):
-    def icil(*args: str) -> subprocess.CompletedProcess:
-        return run_icil(capsys, *args)
+    icil = functools.partial(run_icil, capsys)
 
     # relative paths, as typed at a prompt: minari itself would join a relative root twice
     monkeypatch.chdir(tmp_path)

@@ -23,6 +23,7 @@ from icil.experiments.grid import load_grid
 from icil.experiments.results_table import ResultsTable
 from icil.experiments.runner import run_grid
 from icil.io import atomic_write, check_name, output_lock, resolve_inside, staging_directory
+from in_process import run_icil_process
 
 ROWS_PER_WRITER = 25
 
@@ -119,7 +120,7 @@ def test_reproduce_refuses_an_output_directory_another_sweep_holds(tmp_path):
     )
     assert holder.stdout.readline().strip() == "held"
     command = ["reproduce", "figure3", "--suite", "cartpole", "--methods", "bc", "--out", str(out)]
-    done = subprocess.run([sys.executable, "-m", "icil.cli", *command], capture_output=True, text=True)
+    done = run_icil_process(*command)
     holder.communicate("release\n", timeout=30)
     assert done.returncode == 2 and f"another sweep (pid {holder.pid})" in done.stderr
     assert done.stderr.strip().count("\n") == 0

@@ -36,7 +36,7 @@ from icil.errors import IcilError
 from icil.experiments.curves import CURVES_FOLDER, SEARCH_FILE, write_curves_csv
 from icil.experiments.grid import Cell, Grid, experiment_folder
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
-from icil.experiments.selection import FIT_FILE
+from icil.experiments.selection import kept_configs
 from icil.experiments.suites import experiment_suite
 from icil.io import atomic_write, file_lock, output_lock, resolve_inside, stacked, write_csv
 from icil.workers import WorkerProcess, available_cores, cpu_shares
@@ -269,8 +269,7 @@ def partial_folder(out: Path, cell: Cell) -> Path:
 
 def saved_configs(out: Path, cell: Cell) -> int:
     """How many of ``cell``'s configs a stopped sweep into ``out`` has kept (``partial_folder``)."""
-    folder = partial_folder(out, cell)
-    return sum(1 for _ in folder.glob(f"config_*/{FIT_FILE}")) if folder.is_dir() else 0
+    return kept_configs(partial_folder(out, cell))
 
 
 def _remove_partial(folder: Path) -> None:

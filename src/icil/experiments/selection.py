@@ -393,7 +393,7 @@ def fit_search(
     configs = selection.configs(cell.learner)
     fits = []
     for index, overrides in enumerate(configs):
-        folder = None if saved is None else saved / f"config_{index}"
+        folder = None if saved is None else config_folder(saved, index)
         restored = load_config_fit(folder, cell, index, overrides)
         if restored is not None:
             fits.append(restored)
@@ -415,6 +415,16 @@ FIT_FILE = "fit.json"
 """In a saved config's folder, beside its policy: its scores and curves; written last, so a
 folder without it is an unfinished save."""
 POLICY_FOLDER = "policy"
+
+
+def config_folder(saved: Path, config_id: int) -> Path:
+    """Where ``fit_search`` keeps config ``config_id`` of a cell whose configs go in ``saved``."""
+    return saved / f"config_{config_id}"
+
+
+def kept_configs(saved: Path) -> int:
+    """How many configs ``fit_search`` has finished saving in ``saved``."""
+    return sum(1 for _ in saved.glob(f"config_*/{FIT_FILE}")) if saved.is_dir() else 0
 
 
 def save_config_fit(folder: Path, cell: Cell, fit: ConfigFit) -> None:
