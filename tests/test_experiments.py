@@ -310,3 +310,18 @@ def test_the_report_names_the_methods_that_do_not_fit_their_training_environment
     pd.DataFrame([r for r in frame if r["method"] == "bc"], columns=list(COLUMNS)).to_csv(table, index=False)
     report_directory(tmp_path)
     assert "Every method reaches 0.9 in train0 at every N." in (table.parent / "report.md").read_text()
+
+
+def test_the_report_lists_methods_in_registry_order_whatever_order_the_table_has(tmp_path):
+    base = {column: "" for column in COLUMNS}
+    base.update(experiment="figure3", suite="cartpole", n_traj=5, n_spurious=3, ablation="full")
+    base.update(status="ok", test_factors="1 1 1", run=0, env="test", normalized_return=0.5)
+    table = tmp_path / "figure3" / "cartpole" / "results.csv"
+    table.parent.mkdir(parents=True)
+    finished_first = ["icil", "valuedice", "bc-irm", "bc"]  # the order cells happened to finish in
+    rows = [{**base, "method": method, "config_hash": method} for method in finished_first]
+    pd.DataFrame(rows, columns=list(COLUMNS)).to_csv(table, index=False)
+    report_directory(tmp_path)
+    lines = (table.parent / "report.md").read_text().splitlines()
+    listed = [line.split(" | ")[0].removeprefix("| ") for line in lines if line.startswith("| ")]
+    assert listed[1:5] == ["BC", "BC-IRM", "VDICE", "ICIL"]

@@ -248,8 +248,7 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path, titl
         return "\n".join(lines)
     if experiment == "noise":
         table = summarize(test, ["method", "n_spurious"])
-        order = {method: i for i, method in enumerate(_method_order(table["method"]))}
-        table = table.sort_values("method", key=lambda m: m.map(order), kind="stable")
+        table = _in_method_order(table)
         figure, axis = plt.subplots(figsize=(5.0, 3.6))
         _lines(axis, table, "n_spurious", "method", _name)
         axis.set_xlabel("number of spurious variables k")
@@ -267,6 +266,8 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path, titl
         )
     series = "ablation" if experiment == "ablations" else "method"
     table = summarize(test, [series, "n_traj"])
+    if series == "method":
+        table = _in_method_order(table)
     figure, axis = plt.subplots(figsize=(6.4, 3.8))
     _lines(axis, table, "n_traj", series, _name if series == "method" else (lambda s: s))
     axis.set_xlabel("trajectories per training environment")
@@ -298,7 +299,7 @@ def _train0_table(frame: pd.DataFrame, series: str) -> list[str]:
         return []
     table = summarize(train0, [series, "n_traj"])
     if series == "method":
-        table = table.assign(method=table["method"].map(_name))
+        table = _in_method_order(table).assign(method=lambda t: t["method"].map(_name))
     return [
         "Training environment 0 (train0):",
         "",
@@ -357,6 +358,12 @@ def _icil_against_best_baseline(table: pd.DataFrame, rows: pd.DataFrame) -> list
             f"{icil_row['mean']:.3f} ± {icil_row['sem']:.3f} | {gaps.mean():+.3f} ± {gap_sem:.3f} | {ratio} |"
         )
     return [*lines, ""]
+
+
+def _in_method_order(table: pd.DataFrame) -> pd.DataFrame:
+    """``table``'s rows sorted by method in registry order (stable within a method)."""
+    order = {method: i for i, method in enumerate(_method_order(table["method"]))}
+    return table.sort_values("method", key=lambda m: m.map(order), kind="stable")
 
 
 def _method_order(methods: pd.Series) -> list[str]:
