@@ -316,6 +316,7 @@ def test_the_report_lists_methods_in_registry_order_whatever_order_the_table_has
     base = {column: "" for column in COLUMNS}
     base.update(experiment="figure3", suite="cartpole", n_traj=5, n_spurious=3, ablation="full")
     base.update(status="ok", test_factors="1 1 1", run=0, env="test", normalized_return=0.5)
+    base.update(train_s=1.0, eval_s=1.0)
     table = tmp_path / "figure3" / "cartpole" / "results.csv"
     table.parent.mkdir(parents=True)
     finished_first = ["icil", "valuedice", "bc-irm", "bc"]  # the order cells happened to finish in
@@ -325,3 +326,4 @@ def test_the_report_lists_methods_in_registry_order_whatever_order_the_table_has
     lines = (table.parent / "report.md").read_text().splitlines()
     listed = [line.split(" | ")[0].removeprefix("| ") for line in lines if line.startswith("| ")]
     assert listed[1:5] == ["BC", "BC-IRM", "VDICE", "ICIL"]
+    assert listed[-4:] == ["bc", "bc-irm", "valuedice", "icil"]  # where the time went

@@ -187,7 +187,7 @@ def draw(
             "| method | cells | training s | evaluation s |",
             "|---|---|---|---|",
         ]
-        for method, part in timing.groupby("method", sort=False):
+        for method, part in _in_method_order(timing).groupby("method", sort=False):
             report.append(
                 f"| {_md(method)} | {len(part)} | {part['train_s'].sum():.0f} | {part['eval_s'].sum():.0f} |"
             )
