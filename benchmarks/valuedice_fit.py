@@ -8,12 +8,18 @@ training environment are used.
 
     python benchmarks/valuedice_fit.py [--configs paper,norm,...] [--episodes 30] [--runs 3]
     python benchmarks/valuedice_fit.py --diagnose norm     # where and why the actor's errors stay
+    python benchmarks/valuedice_fit.py --curve "norm actor 1e-4 500k updates"   # how far it must train
 
 ``--diagnose`` trains the named ValueDICE config and BC on the same data and asks, on the training
 states where ValueDICE's greedy action is not the expert's: how sure the actor is of its wrong
 action, whether BC gets those states right (are they ambiguous?), and whether nu prefers the
 expert's action there (nu(x, a_E) below nu at the other actions: nu points the actor the right
 way and the actor does not follow) or not (nu does not discriminate).
+
+``--curve`` trains each named config and records, after every 1000 updates, each run's training accuracy,
+and at ``CHECKPOINTS`` its normalized return in train0; it writes
+``<--out>/valuedice_budget.{csv,png}`` (default ``results/diagnosis``; one config's rows replaced per call, the others
+kept), with BC's accuracy and return after its 10k updates as the yardstick.
 """
 
 from __future__ import annotations
@@ -22,8 +28,10 @@ import argparse
 import itertools
 import json
 import time
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 import icil  # noqa: F401  (before jax: sets the host's device count)
 from icil.algorithms import build_method, fit
@@ -43,6 +51,9 @@ CONFIGS: dict[str, tuple[str, dict]] = {
     "norm actor 1e-4 30k updates": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "steps": 30_000}),
     "norm actor 1e-4 100k updates": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "steps": 100_000}),
     "norm 100k updates": ("valuedice", {**NORM, "steps": 100_000}),
+    # the official online budget: about 5e5 updates (1e5 environment steps, 5 updates each)
+    "norm 500k updates": ("valuedice", {**NORM, "steps": 500_000}),
+    "norm actor 1e-4 500k updates": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "steps": 500_000}),
     "norm batch 256": ("valuedice", {**NORM, "batch_size": 256}),
     "norm actor 1e-4 batch 256": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "batch_size": 256}),
     "norm actor 1e-4 nu 1e-4": ("valuedice", {**NORM, "actor_learning_rate": 1e-4, "learning_rate": 1e-4}),
@@ -168,14 +179,139 @@ def diagnose(name: str, runs: int, suite_name: str) -> dict:
     return {"config": name, "runs": per_run}
 
 
+CHECKPOINTS = (10_000, 30_000, 100_000, 200_000, 300_000, 500_000)
+"""Updates after which ``--curve`` rolls the actor out in train0 (the grid's 10k-30k, then the
+official online budget of about 5e5)."""
+CURVE_FILE = "valuedice_budget.csv"
+
+
+def curve(name: str, runs: int, episodes: int, suite_name: str) -> pd.DataFrame:
+    """Training accuracy per 1000 updates and train0 return at ``CHECKPOINTS``, per run."""
+    method_name, config = CONFIGS[name]
+    suite = get_suite(suite_name)
+    datasets = [demonstrations(suite, 20, run) for run in range(runs)]
+    method = build_method(method_name, DataSpec.of(datasets[0]), config)
+    rows: list[dict] = []
+    started = time.perf_counter()
+
+    def record(phase, step, states):
+        policy = from_fit(method, states, tuple(range(runs)), {"suite": suite.to_json()})
+        returns = [float("nan")] * runs
+        if step in CHECKPOINTS or step == method.config.steps:
+            returns = evaluate_policy(policy, suite, envs=("train0",), episodes=episodes)[
+                "normalized_return"
+            ].tolist()
+        for run, data in enumerate(datasets):
+            accuracy = float((policy.logits(data.obs)[run].argmax(-1) == data.actions).mean())
+            rows.append(
+                {
+                    "config": name,
+                    "run": run,
+                    "updates": step,
+                    "training_accuracy": round(accuracy, 4),
+                    "train0_normalized_return": returns[run],
+                }
+            )
+        if not np.isnan(returns[0]):
+            seconds = time.perf_counter() - started
+            print(
+                f"{name}: {step} updates, accuracy {[r['training_accuracy'] for r in rows[-runs:]]}, "
+                f"train0 {np.round(returns, 3).tolist()} ({seconds:.0f} s)",
+                flush=True,
+            )
+
+    fit(method, datasets, seeds=list(range(runs)), on_state=record)
+    return pd.DataFrame(rows)
+
+
+def write_curve(frame: pd.DataFrame, out: Path) -> Path:
+    """Replace this config's rows in ``out / CURVE_FILE`` and redraw its figure beside it."""
+    path = out / CURVE_FILE
+    if path.exists():
+        kept = pd.read_csv(path)
+        frame = pd.concat([kept[~kept["config"].isin(frame["config"])], frame], ignore_index=True)
+    out.mkdir(parents=True, exist_ok=True)
+    frame.to_csv(path, index=False)
+    draw_curve(frame, path.with_suffix(".png"))
+    return path
+
+
+def draw_curve(frame: pd.DataFrame, path: Path) -> None:
+    """Accuracy and train0 return against updates (log scale): one colour per config, a line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), sharex=True)
+    configs = [c for c in dict.fromkeys(frame["config"]) if c != "bc"]
+    for colour, config in zip(plt.rcParams["axes.prop_cycle"].by_key()["color"], configs, strict=False):
+        for run, part in frame[frame["config"] == config].groupby("run"):
+            label = config if run == 0 else None
+            left.plot(part["updates"], part["training_accuracy"], color=colour, linewidth=0.8, label=label)
+            rolled = part.dropna(subset=["train0_normalized_return"])
+            right.plot(
+                rolled["updates"],
+                rolled["train0_normalized_return"],
+                "o-",
+                color=colour,
+                alpha=0.7,
+                label=label,
+            )
+    bc = frame[frame["config"] == "bc"]
+    if not bc.empty:
+        left.axhline(bc["training_accuracy"].mean(), color="black", linestyle="--", label="BC, 10k updates")
+        right.axhline(bc["train0_normalized_return"].mean(), color="black", linestyle="--", label="BC")
+    right.axhline(0.9, color="grey", linestyle=":", label="fits (0.9)")
+    for axis in (left, right):
+        axis.set_xscale("log")
+        axis.set_xlabel("updates")
+        axis.legend(fontsize=7)
+    left.set_ylabel("training accuracy (greedy action = expert's)")
+    right.set_ylabel("train0 normalized return (each run)")
+    figure.suptitle("ValueDICE on CartPole, N = 20: how many updates it needs to fit", fontsize=10)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+
+
+def bc_reference(runs: int, episodes: int, suite_name: str) -> pd.DataFrame:
+    """BC's accuracy and train0 return after its 10k updates, on the same data."""
+    result = measure("bc", runs, episodes, suite_name)
+    return pd.DataFrame(
+        {
+            "config": "bc",
+            "run": range(runs),
+            "updates": 10_000,
+            "training_accuracy": result["training_accuracy"],
+            "train0_normalized_return": result["train0_normalized_return"],
+        }
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated names from CONFIGS")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--suite", default="cartpole")
+    parser.add_argument("--out", type=Path, default=Path("results/diagnosis"), help="--curve writes here")
     parser.add_argument("--diagnose", metavar="CONFIG", help="where and why a ValueDICE config's errors stay")
+    parser.add_argument(
+        "--curve",
+        metavar="CONFIGS",
+        help="comma-separated: accuracy and return against the number of updates",
+    )
     args = parser.parse_args()
+    if args.curve:
+        names = args.curve.split(",")
+        for name in names:
+            if CONFIGS.get(name, ("",))[0] != "valuedice":
+                parser.error(f"--curve takes ValueDICE configs from CONFIGS, got {name!r}")
+        write_curve(bc_reference(args.runs, args.episodes, args.suite), args.out)
+        for name in names:
+            path = write_curve(curve(name, args.runs, args.episodes, args.suite), args.out)
+        print(f"wrote {path} and {path.with_suffix('.png')}")
+        return
     if args.diagnose:
         if CONFIGS.get(args.diagnose, ("",))[0] != "valuedice":
             parser.error(f"--diagnose takes a ValueDICE config from CONFIGS, got {args.diagnose!r}")
