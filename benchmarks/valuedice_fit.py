@@ -74,6 +74,14 @@ CONFIGS: dict[str, tuple[str, dict]] = {
 }
 
 
+def training_accuracy(policy, datasets) -> list[float]:
+    """Per run, how often its greedy action is the expert's on its own training set."""
+    return [
+        float((policy.logits(data.obs)[run].argmax(-1) == data.actions).mean())
+        for run, data in enumerate(datasets)
+    ]
+
+
 def measure(name: str, runs: int, episodes: int, suite_name: str) -> dict:
     method_name, config = CONFIGS[name]
     suite = get_suite(suite_name)
@@ -82,10 +90,7 @@ def measure(name: str, runs: int, episodes: int, suite_name: str) -> dict:
     method = build_method(method_name, DataSpec.of(datasets[0]), config)
     result = fit(method, datasets, seeds=list(range(runs)))
     policy = from_fit(method, result.state, tuple(range(runs)), {"suite": suite.to_json()})
-    accuracy = [
-        float((policy.logits(data.obs)[run].argmax(-1) == data.actions).mean())
-        for run, data in enumerate(datasets)
-    ]
+    accuracy = training_accuracy(policy, datasets)
     rows = evaluate_policy(policy, suite, envs=("train0",), episodes=episodes)
     return {
         "config": name,
@@ -201,8 +206,7 @@ def curve(name: str, runs: int, episodes: int, suite_name: str) -> pd.DataFrame:
             returns = evaluate_policy(policy, suite, envs=("train0",), episodes=episodes)[
                 "normalized_return"
             ].tolist()
-        for run, data in enumerate(datasets):
-            accuracy = float((policy.logits(data.obs)[run].argmax(-1) == data.actions).mean())
+        for run, accuracy in enumerate(training_accuracy(policy, datasets)):
             rows.append(
                 {
                     "config": name,

@@ -79,12 +79,13 @@ def _md(value: object) -> str:
 
 
 def summarize(frame: pd.DataFrame, by: list[str]) -> pd.DataFrame:
-    """Mean, standard error and count of the normalized return over runs (ok rows only)."""
+    """Mean, standard error and count of the normalized return over runs (ok rows only); grouped
+    by method, the methods come in registry order."""
     ok = frame[frame["status"] == "ok"]
     grouped = ok.groupby(by, sort=False)["normalized_return"]
     table = grouped.agg(mean="mean", std="std", runs="count").reset_index()
     table["sem"] = table["std"].fillna(0.0) / np.sqrt(table["runs"])
-    return table
+    return _in_method_order(table) if "method" in by else table
 
 
 def _save(figure: plt.Figure, path: Path) -> None:
@@ -248,7 +249,6 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path, titl
         return "\n".join(lines)
     if experiment == "noise":
         table = summarize(test, ["method", "n_spurious"])
-        table = _in_method_order(table)
         figure, axis = plt.subplots(figsize=(5.0, 3.6))
         _lines(axis, table, "n_spurious", "method", _name)
         axis.set_xlabel("number of spurious variables k")
@@ -266,8 +266,6 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path, titl
         )
     series = "ablation" if experiment == "ablations" else "method"
     table = summarize(test, [series, "n_traj"])
-    if series == "method":
-        table = _in_method_order(table)
     figure, axis = plt.subplots(figsize=(6.4, 3.8))
     _lines(axis, table, "n_traj", series, _name if series == "method" else (lambda s: s))
     axis.set_xlabel("trajectories per training environment")
@@ -299,7 +297,7 @@ def _train0_table(frame: pd.DataFrame, series: str) -> list[str]:
         return []
     table = summarize(train0, [series, "n_traj"])
     if series == "method":
-        table = _in_method_order(table).assign(method=lambda t: t["method"].map(_name))
+        table = table.assign(method=table["method"].map(_name))
     return [
         "Training environment 0 (train0):",
         "",
