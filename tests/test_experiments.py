@@ -1,5 +1,6 @@
 """The experiment runner: resumption after a kill, failed cells, the Ray backend, and the report."""
 
+import json
 import shutil
 import signal
 import subprocess
@@ -82,6 +83,7 @@ def test_a_failing_cell_is_recorded_and_the_sweep_goes_on(tmp_path):
     failed = frame[frame["status"] == "failed"]
     assert len(failed) == 1 and "unknown method 'no-such-method'" in failed["error"].iloc[0]
     assert (frame[frame["method"] == "bc"]["status"] == "ok").sum() == 2
+    assert not (path.parent / "partial").exists()  # the done cell's training checkpoint is gone
     # resuming does not redo the failed cell unless asked
     assert ResultsTable(path).finished() == ResultsTable(path).finished(retry_failed=False)
     assert len(ResultsTable(path).finished(retry_failed=True)) == 1
@@ -275,11 +277,16 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
         saved.write_text("{}")
     (saved.parent.parent / "config_3").mkdir()  # a save cut short: not counted
     assert saved_configs(tmp_path, icil_cell) == 3
+    # ... and the config in training, stopped 4000 updates into its second phase
+    progress = saved.parent.parent / "config_3" / "training" / "progress.json"
+    progress.parent.mkdir()
+    progress.write_text(json.dumps({"phase_index": 1, "steps_done": 4000}))
     printed = run_icil(
         capsys, "reproduce", "figure3-selected", "--suite", "cartpole", "--out", str(tmp_path), "--plan"
     ).stdout
     line = (
-        "to run: cartpole icil N=20 train-val x8 (no recorded time; 3 of 8 configs kept from a stopped sweep)"
+        "to run: cartpole icil N=20 train-val x8 (no recorded time; 3 of 8 configs kept from a stopped sweep;"
+        " the training of config_3 resumes from update 4000 of phase 2)"
     )
     assert line in " ".join(printed.split())
 

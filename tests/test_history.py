@@ -70,6 +70,31 @@ def test_icil_train_with_a_holdout_scores_it_per_chunk(dataset, tmp_path):
     assert min(info["holdout"]["heldout_transitions_per_env"]) > 0  # one of two trajectories per env
 
 
+def test_a_stopped_icil_train_resumes_from_its_checkpoint_to_the_same_policy(dataset, tmp_path):
+    from icil.algorithms.checkpoint import TrainingCheckpoint
+    from icil.policy import Policy
+
+    whole = train(dataset, tmp_path / "whole")
+    data = load_dataset(dataset).transitions
+    learner = build_method("bc", DataSpec.of(data), {"steps": STEPS})
+
+    def stop(phase: str, done: int, total: int, metrics: dict) -> None:
+        raise KeyboardInterrupt  # the user's Ctrl-C after the first chunk, once it is saved
+
+    checkpoint = TrainingCheckpoint(tmp_path / "resumed" / "training", every_s=0.0)
+    with pytest.raises(KeyboardInterrupt):
+        fit(learner, [data], [3, 8], chunk_steps=500, on_chunk=stop, checkpoint=checkpoint)
+    command = ["train", "--method", "bc", "--data", str(dataset), "--out", str(tmp_path / "resumed")]
+    result = CliRunner().invoke(app, [*command, "--seeds", "3,8", "--steps", str(STEPS)])
+    assert result.exit_code == 0, result.output
+    assert "resuming the stopped training" in result.output and "from update 500" in result.output
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "resumed" / "history.csv"), whole)
+    before, after = Policy.load(tmp_path / "whole"), Policy.load(tmp_path / "resumed")
+    for a, b in zip(jax.tree.leaves(before.params), jax.tree.leaves(after.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not (tmp_path / "resumed" / "training").exists()  # gone once the policy is saved
+
+
 def test_icil_train_refuses_a_holdout_that_is_not_a_fraction(dataset, tmp_path):
     result = CliRunner().invoke(
         app,
@@ -202,7 +227,10 @@ def test_recording_curves_leaves_the_engines_numbers_unchanged(dataset):
         )
     for a, b in zip(jax.tree.leaves(plain.state), jax.tree.leaves(hooked.state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert hooked.history == plain.history == seen
-    frame = history_frame(recorder.history(hooked), seeds)
+    assert hooked.history == seen  # with the held-out scores on_state returned
+    assert [{name: e[name] for name in p} for p, e in zip(plain.history, hooked.history, strict=True)] == (
+        plain.history
+    )
+    frame = history_frame(hooked.history, seeds)
     assert len(frame) == 2 * 2 and list(frame.columns) == BC_COLUMNS + HELDOUT_COLUMNS
     np.testing.assert_array_equal(frame["heldout_accuracy"], frame["train_accuracy"])  # the same split

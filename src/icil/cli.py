@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -16,6 +17,8 @@ from rich.table import Table
 from icil.errors import IcilError
 
 if TYPE_CHECKING:
+    from icil.algorithms.base import Method
+    from icil.algorithms.checkpoint import Resumed
     from icil.experiments.grid import Grid
 
 app = typer.Typer(
@@ -408,6 +411,21 @@ def check_new_directory(path: Path, flag: str = "--out") -> None:
 # --------------------------------------------------------------------------- train
 
 
+TRAINING_CHECKPOINT = "training"
+"""In ``icil train``'s --out while it trains: the checkpoint a stopped training resumes from."""
+
+
+def _say_resumed(console: Console, learner: Method, out: Path) -> Callable[[Resumed], None]:
+    def say(resumed: Resumed) -> None:
+        phase = learner.phases()[resumed.phase_index].name
+        console.print(
+            f"resuming the stopped training in {out / TRAINING_CHECKPOINT}: "
+            f"phase '{phase}' from update {resumed.steps_done}"
+        )
+
+    return say
+
+
 @app.command()
 def train(
     method: Annotated[str, typer.Option(help=f"imitation method: {METHOD_NAMES}")],
@@ -425,9 +443,11 @@ def train(
     ] = None,
 ) -> None:
     """Train a method on a dataset, all seeds together, and save the policy and its training
-    curves (history.csv: one row per chunk of updates and run)."""
+    curves (history.csv: one row per chunk of updates and run). The training is checkpointed in
+    OUT/training every 10 minutes: run the same command again to resume a stopped one."""
     from icil.algorithms import build_method, get_method
     from icil.algorithms.base import DataSpec
+    from icil.algorithms.checkpoint import TrainingCheckpoint
     from icil.experiments.curves import CurveRecorder, split_for_training, write_history
     from icil.frame_data import load_any_dataset
     from icil.io import check_output_directory
@@ -447,9 +467,10 @@ def train(
     dataset = load_any_dataset(data)
     transitions, split = split_for_training(dataset.transitions, holdout)
     learner = build_method(method, DataSpec.of(transitions), overrides)
+    checkpoint = TrainingCheckpoint(out / TRAINING_CHECKPOINT, on_resume=_say_resumed(console, learner, out))
     with CurveRecorder(learner, run_seeds, split, tensorboard) as recorder:
         result = fit_with_progress(
-            learner, [transitions], run_seeds, console, recorder.on_state, recorder.on_history
+            learner, [transitions], run_seeds, console, recorder.on_state, recorder.on_history, checkpoint
         )
     info = {
         "data": str(data),
@@ -460,7 +481,8 @@ def train(
     if split is not None:
         info["holdout"] = {"fraction": holdout, "heldout_transitions_per_env": split[1].env_counts().tolist()}
     path = from_fit(learner, result.state, tuple(run_seeds), info).save(out)
-    curves = write_history(path, recorder.history(result), run_seeds)
+    curves = write_history(path, result.history, run_seeds)
+    checkpoint.remove()
     console.print(
         f"policy of {len(run_seeds)} run(s) written to {path} ({sum(result.seconds.values()):.1f} s); "
         f"training curves in {curves}"
@@ -792,7 +814,7 @@ def _describe_sweep(grid: Grid, out: Path) -> None:
 
 def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
     """What is already in the sweep's tables and what the rest may take (each cell, with ``plan``)."""
-    from icil.experiments.runner import saved_configs, sweep_plan
+    from icil.experiments.runner import saved_configs, saved_training, sweep_plan
 
     pending = sweep_plan(grid, out, retry_failed)
     if plan:
@@ -801,6 +823,11 @@ def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> 
             saved = saved_configs(out, cell) if cell.selection is not None else 0
             if saved:
                 about += f"; {saved} of {cell.selection.n_configs} configs kept from a stopped sweep"
+            training = saved_training(out, cell)
+            if training is not None:
+                where, phase, step = training
+                where = "" if where == "." else f" of {where}"
+                about += f"; the training{where} resumes from update {step} of phase {phase + 1}"
             console.print(f"  to run: {cell.label()} ({about})", highlight=False)
     known = [seconds for _, seconds in pending if seconds is not None]
     line = f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables, {len(pending)} to run"

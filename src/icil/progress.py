@@ -20,6 +20,7 @@ from rich.progress import (
 )
 
 from icil.algorithms.base import FitResult, HistoryHook, Method, StateHook, fit
+from icil.algorithms.checkpoint import TrainingCheckpoint
 from icil.data import Transitions
 
 CHUNK_STEPS = 500
@@ -48,9 +49,10 @@ def fit_with_progress(
     console: Console | None = None,
     on_state: StateHook | None = None,
     on_history: HistoryHook | None = None,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> FitResult:
     """``icil.algorithms.fit`` with a progress bar per phase and the last chunk's metrics
-    (``on_state`` and ``on_history`` are passed on to ``fit``)."""
+    (``on_state``, ``on_history`` and ``checkpoint`` are passed on to ``fit``)."""
     console = console or Console()
     with Progress(
         *_bar_columns("metrics"),
@@ -79,6 +81,7 @@ def fit_with_progress(
             on_chunk=on_chunk,
             on_state=on_state,
             on_history=on_history,
+            checkpoint=checkpoint,
         )
 
 

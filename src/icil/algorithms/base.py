@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from icil.algorithms.checkpoint import TrainingCheckpoint, fingerprint
 from icil.data import Transitions
 from icil.errors import IcilError
 from icil.frame_data import FrameTransitions
@@ -322,13 +323,16 @@ class FitResult:
 
 
 ProgressHook = Callable[[str, int, int, dict[str, float]], None]
-"""Called after each chunk with (phase name, steps done, phase steps, mean metrics of run 0)."""
+"""Called after each chunk (after ``on_state`` and the checkpoint's save) with (phase name, steps
+done, phase steps, mean metrics of run 0)."""
 
-StateHook = Callable[[str, int, State], None]
-"""Called after each chunk with (phase name, steps done, the states of every run, run axis first)."""
+StateHook = Callable[[str, int, State], Mapping[str, list[float]] | None]
+"""Called after each chunk with (phase name, steps done, the states of every run, run axis first);
+the scores it returns (a list of floats over the runs per name, say held-out accuracy) join the chunk's
+``FitResult.history`` entry, so a resumed fit (``checkpoint``) keeps them too."""
 
 HistoryHook = Callable[[dict[str, Any]], None]
-"""Called after each chunk (after ``on_chunk`` and ``on_state``) with its ``FitResult.history``
+"""Called after each chunk (after ``on_state`` and ``on_chunk``) with its ``FitResult.history``
 entry: ``phase``, ``step`` and every metric as a list over the runs."""
 
 
@@ -350,11 +354,16 @@ def fit(
     on_chunk: ProgressHook | None = None,
     on_state: StateHook | None = None,
     on_history: HistoryHook | None = None,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> FitResult:
     """Train ``len(seeds)`` runs, run ``i`` on ``datasets[i]`` (or all on one dataset).
 
     ``on_state`` sees the trained states after every chunk (to score a held-out split, say);
     ``on_history`` sees every run's metrics of each chunk as it ends (to log them live, say).
+    With ``checkpoint``, the training is saved every ``checkpoint.every_s`` seconds (at the end of
+    a chunk) and at the end of each phase, and a fit of the same training stopped before resumes
+    from its last save with the same numbers. The chunks before it are not seen again by
+    ``on_chunk`` and ``on_state``; their history (with ``on_state``'s scores) is restored.
 
     The runs are cut into groups of ``min(RUNS_PER_PROGRAM, len(seeds))`` (the last one padded with
     copies of the last run, dropped at the end); each group trains as one ``jit(vmap(scan))``
@@ -383,19 +392,36 @@ def fit(
     groups = _split_runs((jax.vmap(method.init)(init_keys[:, 0]), train_keys[:, 0], data), size, devices)
     history: list[dict[str, Any]] = []
     seconds: dict[str, float] = {}
+    first_phase, first_step = 0, 0
+    if checkpoint is not None:
+        checkpoint.start(fingerprint(method, padded_seeds, chunk_steps, data))
+        resumed = checkpoint.load([(state, keys) for state, keys, _ in groups])
+        if resumed is not None:
+            groups = [
+                (*jax.device_put(saved, devices[j % len(devices)]), data)
+                for j, (saved, (_, _, data)) in enumerate(zip(resumed.groups, groups, strict=True))
+            ]
+            history, seconds = resumed.history, resumed.seconds
+            first_phase, first_step = resumed.phase_index, resumed.steps_done
     with ThreadPoolExecutor(max_workers=len(devices), thread_name_prefix="icil-device") as pool:
-        for phase in phases:
-            started = time.perf_counter()
+        for index, phase in enumerate(phases[first_phase:], start=first_phase):
+            started = time.perf_counter() - seconds.get(phase.name, 0.0)
+
+            def save(done: int, groups: list[Group], index: int = index, started: float = started) -> None:
+                spent = {**seconds, phases[index].name: time.perf_counter() - started}
+                checkpoint.save(index, done, [(s, k) for s, k, _ in groups], history, spent)
+
             groups = _run_phase(
                 method,
                 phase,
                 groups,
                 len(devices),
-                chunk_steps,
+                (first_step if index == first_phase else 0, chunk_steps),
                 pool,
                 history,
                 (on_chunk, on_state, on_history),
                 len(seeds),
+                None if checkpoint is None else _Saver(checkpoint, save),
             )
             seconds[phase.name] = time.perf_counter() - started
     state = _joined_state(groups, len(seeds))
@@ -467,20 +493,22 @@ def _run_phase(
     phase: Phase,
     groups: list[Group],
     n_devices: int,
-    chunk_steps: int,
+    steps: tuple[int, int],
     pool: ThreadPoolExecutor,
     history: list[dict[str, Any]],
     hooks: tuple[ProgressHook | None, StateHook | None, HistoryHook | None],
     n_runs: int,
+    saver: _Saver | None,
 ) -> list[Group]:
-    """Each chunk runs on every device at once: one thread per device runs that device's groups.
+    """The phase's chunks from ``steps = (done, chunk_steps)`` on. Each chunk runs on every device at
+    once: one thread per device runs that device's groups.
 
     (XLA's CPU client runs the parts of one multi-device program one after another; threads that
     each wait on their own device's program run side by side, the GIL released while they wait.)
     """
     on_chunk, on_state, on_history = hooks
+    done, chunk_steps = steps
     chunk = min(chunk_steps, phase.steps)
-    done = 0
     while done < phase.steps:
         length = min(chunk, phase.steps - done)
         outputs = _on_every_device(_chunk_program(method, phase, length), groups, done, n_devices, pool)
@@ -490,13 +518,23 @@ def _run_phase(
             name: np.concatenate([np.asarray(out[2][name]) for out in outputs]) for name in outputs[0][2]
         }
         history.append({"phase": phase.name, "step": done, **{k: v.tolist() for k, v in means.items()}})
+        if on_state is not None:
+            scores = on_state(phase.name, done, _joined_state(groups, n_runs))
+            history[-1].update({name: list(values) for name, values in (scores or {}).items()})
+        if saver is not None and (done == phase.steps or saver.checkpoint.due()):
+            saver.save(done, groups)  # before the hooks that show progress, which a Ctrl-C may stop
         if on_chunk is not None:
             on_chunk(phase.name, done, phase.steps, {k: float(v[0]) for k, v in means.items()})
-        if on_state is not None:
-            on_state(phase.name, done, _joined_state(groups, n_runs))
         if on_history is not None:
             on_history(_without_padding(history[-1], n_runs))
     return groups
+
+
+class _Saver(NamedTuple):
+    """A fit's checkpoint and how to save a phase's groups into it after ``done`` updates."""
+
+    checkpoint: TrainingCheckpoint
+    save: Callable[[int, list[Group]], None]
 
 
 def _joined_state(groups: list[Group], n_runs: int) -> State:

@@ -28,7 +28,7 @@ from icil.experiments.selection import action_scores, split_holdout
 from icil.io import check_name, resolve_inside, write_csv
 
 if TYPE_CHECKING:  # `icil report` reads curves without loading jax
-    from icil.algorithms.base import FitResult, Method, State
+    from icil.algorithms.base import Method, State
     from icil.data import Transitions
 
 HISTORY_FILE = "history.csv"
@@ -143,9 +143,9 @@ def cumulative_steps(frame: pd.DataFrame) -> pd.Series:
 
 class CurveRecorder:
     """The hooks of one ``fit`` that add to its curves: with a held-out split, each policy
-    chunk's scores (``on_state``); with a TensorBoard directory, every run's scalars as each
-    chunk ends (``on_history``), in ``DIR/seed<seed>`` (one TensorBoard run per seed) as
-    ``<phase>/<metric>`` against the updates since the start of training.
+    chunk's scores (``on_state``, which ``fit`` adds to the chunk's history); with a TensorBoard
+    directory, every run's scalars as each chunk ends (``on_history``), in ``DIR/seed<seed>`` (one
+    TensorBoard run per seed) as ``<phase>/<metric>`` against the updates since the start of training.
 
     Use it as a context manager: it closes the TensorBoard files."""
 
@@ -158,14 +158,13 @@ class CurveRecorder:
     ) -> None:
         self.learner, self.seeds, self.split = learner, tuple(seeds), split
         self.policy_phase = learner.phases()[-1].name
-        self.scores: dict[tuple[str, int], dict[str, list[float]]] = {}
         self.writers = _tensorboard_writers(tensorboard, self.seeds) if tensorboard is not None else []
         self.phase_ends: dict[str, int] = {}
 
-    def on_state(self, phase: str, step: int, state: State) -> None:
-        """Score the policy of ``state`` on every run's training and held-out splits."""
+    def on_state(self, phase: str, step: int, state: State) -> dict[str, list[float]] | None:
+        """The policy of ``state`` scored on every run's training and held-out splits."""
         if self.split is None or phase != self.policy_phase:
-            return
+            return None
         from icil.policy import from_fit
 
         train, heldout = self.split
@@ -173,13 +172,12 @@ class CurveRecorder:
         loglik, heldout_accuracy = action_scores(policy, [heldout] * len(self.seeds))
         _, train_accuracy = action_scores(policy, [train] * len(self.seeds))
         values = (loglik, heldout_accuracy, train_accuracy)
-        self.scores[(phase, step)] = {n: v.tolist() for n, v in zip(SCORE_NAMES, values, strict=True)}
+        return {n: v.tolist() for n, v in zip(SCORE_NAMES, values, strict=True)}
 
     def on_history(self, entry: Mapping[str, Any]) -> None:
         """Write the chunk's scalars (and its held-out scores) for TensorBoard."""
         if not self.writers:
             return
-        entry = self._scored(entry)
         self.phase_ends[entry["phase"]] = entry["step"]
         done = entry["step"] + sum(end for phase, end in self.phase_ends.items() if phase != entry["phase"])
         for run, writer in enumerate(self.writers):
@@ -187,13 +185,6 @@ class CurveRecorder:
                 if name not in CHUNK_COLUMNS:
                     writer.add_scalar(f"{entry['phase']}/{name}", float(values[run]), done)
             writer.flush()
-
-    def history(self, result: FitResult) -> list[dict[str, Any]]:
-        """``result.history`` with each policy chunk's held-out scores."""
-        return [self._scored(entry) for entry in result.history]
-
-    def _scored(self, entry: Mapping[str, Any]) -> dict[str, Any]:
-        return {**entry, **self.scores.get((entry["phase"], entry["step"]), {})}
 
     def __enter__(self) -> CurveRecorder:
         return self

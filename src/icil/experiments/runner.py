@@ -36,7 +36,7 @@ from icil.errors import IcilError
 from icil.experiments.curves import CURVES_FOLDER, SEARCH_FILE, write_curves_csv
 from icil.experiments.grid import Cell, Grid, experiment_folder
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
-from icil.experiments.selection import kept_configs
+from icil.experiments.selection import TRAINING_FOLDER, kept_configs
 from icil.experiments.suites import experiment_suite
 from icil.io import atomic_write, file_lock, output_lock, resolve_inside, stacked, write_csv
 from icil.workers import WorkerProcess, available_cores, cpu_shares
@@ -71,7 +71,8 @@ class CellOutput(NamedTuple):
 
 def run_cell(cell: Cell, saved: Path | None = None) -> CellOutput:
     """Train and evaluate one cell; never raises (a failure becomes a ``failed`` row). A selection
-    cell keeps each trained config in ``saved`` and resumes from those found there."""
+    cell keeps each trained config in ``saved`` and resumes from those found there; any cell keeps
+    a checkpoint of the training in progress there, and resumes from it."""
     started = time.perf_counter()
     base = {
         "experiment": cell.experiment,
@@ -117,6 +118,7 @@ def _train_and_evaluate(cell: Cell, saved: Path | None) -> Trained:
     """Train ``cell``'s method on its suite's data and score it, whichever suite it is."""
     from icil.algorithms import build_method, fit
     from icil.algorithms.base import DataSpec
+    from icil.algorithms.checkpoint import TrainingCheckpoint
     from icil.policy import from_fit
 
     started = time.perf_counter()
@@ -131,7 +133,8 @@ def _train_and_evaluate(cell: Cell, saved: Path | None) -> Trained:
     seeds = list(range(cell.runs))
     datasets = suite.training_data(cell)
     learner = build_method(cell.learner, DataSpec.of(datasets[0]), cell.method_overrides())
-    result = fit(learner, datasets, seeds)
+    checkpoint = None if saved is None else TrainingCheckpoint(saved / TRAINING_FOLDER)
+    result = fit(learner, datasets, seeds, checkpoint=checkpoint)
     _check_finite(result.history)
     train_s = time.perf_counter() - started
     curves = [{"config_id": -1, "overrides": {}, "history": result.history}]
@@ -259,7 +262,7 @@ def _read_configs(path: Path) -> dict[str, Any]:
 
 PARTIAL_FOLDER = "partial"
 """Beside a results table: ``partial/<config_hash>/``, the configs a selection cell has trained so
-far; removed once the cell's rows are in the table."""
+far and the checkpoint of the training in progress; removed once the cell's rows are in the table."""
 
 
 def partial_folder(out: Path, cell: Cell) -> Path:
@@ -270,6 +273,19 @@ def partial_folder(out: Path, cell: Cell) -> Path:
 def saved_configs(out: Path, cell: Cell) -> int:
     """How many of ``cell``'s configs a stopped sweep into ``out`` has kept (``partial_folder``)."""
     return kept_configs(partial_folder(out, cell))
+
+
+def saved_training(out: Path, cell: Cell) -> tuple[str, int, int] | None:
+    """Where a stopped sweep into ``out`` left ``cell``'s training in progress: the folder of its
+    checkpoint (relative to the cell's), its phase index and the updates done in that phase."""
+    from icil.algorithms.checkpoint import PROGRESS_FILE, saved_progress
+
+    folder = partial_folder(out, cell)
+    for progress_file in sorted(folder.glob(f"**/{TRAINING_FOLDER}/{PROGRESS_FILE}")):
+        progress = saved_progress(progress_file.parent)
+        if progress is not None:
+            return (str(progress_file.parent.parent.relative_to(folder)), *progress)
+    return None
 
 
 def _remove_partial(folder: Path) -> None:

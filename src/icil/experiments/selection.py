@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import pandas as pd
 
+from icil.algorithms.checkpoint import TrainingCheckpoint
 from icil.data import Transitions
 from icil.errors import IcilError
 from icil.io import atomic_write
@@ -384,6 +385,8 @@ def fit_search(
     With ``saved`` (a folder of this cell's alone), each trained config is kept there as it
     finishes and a config found there is read back instead of trained: a cell stopped after
     some of its configs (an hour's work for ICIL) resumes from the next one, with the same numbers.
+    The config in training keeps a training checkpoint there too, so it resumes from its last
+    save (``icil.algorithms.checkpoint``) rather than from its first update.
     """
     started = time.perf_counter()
     selection = cell.selection
@@ -400,7 +403,8 @@ def fit_search(
             _report_config(cell, restored, len(configs), f"restored from {folder}")
             continue
         config_started = time.perf_counter()
-        fits.append(train_config(cell, index, overrides, train, heldout, suite))
+        checkpoint = None if folder is None else TrainingCheckpoint(folder / TRAINING_FOLDER)
+        fits.append(train_config(cell, index, overrides, train, heldout, suite, checkpoint))
         if folder is not None:
             save_config_fit(folder, cell, fits[-1])
         _report_config(
@@ -415,6 +419,8 @@ FIT_FILE = "fit.json"
 """In a saved config's folder, beside its policy: its scores and curves; written last, so a
 folder without it is an unfinished save."""
 POLICY_FOLDER = "policy"
+TRAINING_FOLDER = "training"
+"""In a config's folder while it trains: its training checkpoint; gone once the config is saved."""
 
 
 def config_folder(saved: Path, config_id: int) -> Path:
@@ -509,8 +515,10 @@ def train_config(
     train: Sequence[Transitions],
     heldout: Sequence[Transitions],
     suite: Any,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> ConfigFit:
-    """One config, all runs in one ``fit``, scored on the training and held-out splits only."""
+    """One config, all runs in one ``fit``, scored on the training and held-out splits only;
+    ``checkpoint`` as in ``fit``."""
     from icil.algorithms import build_method, fit
     from icil.algorithms.base import DataSpec
     from icil.policy import from_fit
@@ -518,32 +526,30 @@ def train_config(
     seeds = list(range(cell.runs))
     learner = build_method(cell.learner, DataSpec.of(train[0]), {**cell.method_overrides(), **overrides})
     policy_phase = learner.phases()[-1].name
-    scores: dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def score_chunk(phase: str, step: int, state: Any) -> None:
+    def score_chunk(phase: str, step: int, state: Any) -> dict[str, list[float | None]] | None:
         """Held-out log-likelihood and accuracy, and training accuracy, after each policy chunk."""
         if phase != policy_phase:
-            return
+            return None
         chunk_policy = from_fit(learner, state, tuple(seeds), {})
         loglik, heldout_accuracy = action_scores(chunk_policy, heldout)
         _, train_accuracy = action_scores(chunk_policy, train)
-        scores[(phase, step)] = (loglik, heldout_accuracy, train_accuracy)
+        scores = (loglik, heldout_accuracy, train_accuracy)
+        return dict(zip(CHUNK_SCORES, map(_json_floats, scores), strict=True))
 
-    result = fit(learner, train, seeds, on_state=score_chunk)
-    names = ("val_loglik", "heldout_accuracy", "train_accuracy")
-    history = [
-        {
-            **entry,
-            **dict(
-                zip(names, map(_json_floats, scores.get((entry["phase"], entry["step"]), ())), strict=False)
-            ),
-        }
-        for entry in result.history
-    ]
+    result = fit(learner, train, seeds, on_state=score_chunk, checkpoint=checkpoint)
     # the last chunk's scores are those of the final state
-    val_loglik, heldout_accuracy, train_accuracy = scores[(policy_phase, result.history[-1]["step"])]
+    val_loglik, heldout_accuracy, train_accuracy = (
+        np.asarray(result.history[-1][name], dtype=np.float64) for name in CHUNK_SCORES
+    )
     policy = from_fit(learner, result.state, tuple(seeds), {"suite": suite.to_json()})
-    return ConfigFit(config_id, overrides, policy, history, val_loglik, train_accuracy, heldout_accuracy)
+    return ConfigFit(
+        config_id, overrides, policy, result.history, val_loglik, train_accuracy, heldout_accuracy
+    )
+
+
+CHUNK_SCORES = ("val_loglik", "heldout_accuracy", "train_accuracy")
+"""The scores ``train_config`` adds to each policy chunk of a config's history."""
 
 
 def evaluate_search(
