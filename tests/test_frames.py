@@ -19,7 +19,7 @@ from icil.collect_frames import collect_frame_demonstrations
 from icil.envs.rotated import AtariSettings
 from icil.errors import IcilError
 from icil.frame_data import FrameTransitions, load_frame_dataset, save_frame_dataset
-from icil.policy import Policy
+from icil.policy import Policy, from_fit
 
 CAMERAS = {"train0": 10.0, "train1": -10.0}
 
@@ -365,3 +365,34 @@ def test_a_beamrider_cell_goes_stale_when_the_shipped_weights_change(tmp_path, m
     save_atari_expert(tmp_path / "beamrider", "beamrider", shape, init_params(shape, jax.random.key(0)), {})
     monkeypatch.setattr(atari, "WEIGHTS_ROOT", tmp_path)
     assert cell.config_hash() != shipped  # another demonstrator: the cell runs again
+
+
+def test_a_stopped_frame_evaluation_reads_back_its_finished_rows(demos, tmp_path, monkeypatch):
+    """Games on pixels take up to an hour per run here: each finished (run, camera) row is kept,
+    and read back only for the same parameters and games."""
+    from icil import evaluate_frames
+    from icil.pixel_suite import PixelSuite
+
+    suite = PixelSuite("beamrider", max_steps=20)
+    bc = build_method("bc", DataSpec.of(demos), {"steps": 2, "batch_size": 16})
+    policy = from_fit(bc, fit(bc, [demos], seeds=[0, 1], chunk_steps=2).state, (0, 1), {})
+    saved = tmp_path / "evaluation"
+    played = evaluate_frames.evaluate_frame_policy(policy, suite, ["test", "train0"], 2, saved)
+    assert sorted(p.name for p in saved.iterdir()) == [
+        "run0_test.json",
+        "run0_train0.json",
+        "run1_test.json",
+        "run1_train0.json",
+    ]
+    (saved / "run1_train0.json").unlink()  # stopped during run 1's last games
+    games = []
+    real = evaluate_frames.run_atari_episodes
+    monkeypatch.setattr(evaluate_frames, "run_atari_episodes", lambda *a: games.append(a[4]) or real(*a))
+    resumed = evaluate_frames.evaluate_frame_policy(policy, suite, ["test", "train0"], 2, saved)
+    assert games == [10.0]  # only the missing row's camera was played again
+    pd.testing.assert_frame_equal(resumed, played)
+    # other parameters (another training) play every game again
+    other = Policy(bc, jax.tree.map(lambda x: x + 1e-3, policy.params), (0, 1))
+    games.clear()
+    evaluate_frames.evaluate_frame_policy(other, suite, ["test", "train0"], 2, saved)
+    assert len(games) == 4

@@ -8,22 +8,35 @@ took the expert's action. Returns are normalized once the suite has its expert r
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Sequence
+from pathlib import Path
 
+import jax
 import numpy as np
 import pandas as pd
 
 from icil.errors import IcilError
 from icil.evaluate import EVAL_SEED_OFFSET
 from icil.experts.atari import load_atari_expert, run_atari_episodes
+from icil.io import atomic_write
 from icil.pixel_suite import PixelSuite
 from icil.policy import Policy
 
 
 def evaluate_frame_policy(
-    policy: Policy, suite: PixelSuite, envs: Sequence[str] = ("train0", "test"), episodes: int = 30
+    policy: Policy,
+    suite: PixelSuite,
+    envs: Sequence[str] = ("train0", "test"),
+    episodes: int = 30,
+    saved: Path | None = None,
 ) -> pd.DataFrame:
-    """Game scores of each run's policy in each environment, one row per (run, environment)."""
+    """Game scores of each run's policy in each environment, one row per (run, environment).
+
+    With ``saved`` (a folder of this evaluation's alone), each row is kept there as its games end
+    and a row found there for the same run's parameters, camera and games is read back instead of
+    played: an evaluation stopped after some of its runs (up to an hour each here) resumes."""
     if not policy.method.spec.is_frames:
         raise IcilError(f"{policy.source} acts on vectors; evaluate it with icil.evaluate.evaluate_policy")
     if episodes < 1:
@@ -39,6 +52,11 @@ def evaluate_frame_policy(
             np.random.SeedSequence([seed, EVAL_SEED_OFFSET]).generate_state(1)[0] % EVAL_SEED_OFFSET
         )
         for env, degrees in cameras.items():
+            key = _row_key(one, suite, episodes, first_game, degrees, trained_steps)
+            kept = _kept_row(saved, run, env, key)
+            if kept is not None:
+                rows.append(kept)
+                continue
             result = run_atari_episodes(
                 lambda stacks, one=one: one.act(stacks)[0],
                 suite.game_settings(expert.settings),
@@ -63,4 +81,34 @@ def evaluate_frame_policy(
                     "camera_degrees": degrees,
                 }
             )
+            _keep_row(saved, run, env, key, rows[-1])
     return pd.DataFrame(rows)
+
+
+def _row_key(one: Policy, suite: PixelSuite, episodes: int, first_game: int, degrees: float, steps) -> str:
+    """What a row's games depend on: the run's parameters, the suite, the games and the expert."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(one.params):
+        digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    described = [suite.to_json(), episodes, first_game, degrees, steps, digest.hexdigest()]
+    return hashlib.sha256(json.dumps(described, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _row_file(saved: Path, run: int, env: str) -> Path:
+    return saved / f"run{run}_{env}.json"
+
+
+def _kept_row(saved: Path | None, run: int, env: str, key: str) -> dict | None:
+    if saved is None:
+        return None
+    try:
+        kept = json.loads(_row_file(saved, run, env).read_text())
+        return dict(kept["row"]) if kept["key"] == key else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # none, unreadable or another evaluation's: played again, and saved over
+
+
+def _keep_row(saved: Path | None, run: int, env: str, key: str, row: dict) -> None:
+    if saved is not None:
+        # Python's json writes and reads NaN (a return not normalized yet), so the row comes back as it was
+        atomic_write(_row_file(saved, run, env), (json.dumps({"key": key, "row": row}) + "\n").encode())

@@ -139,7 +139,12 @@ def _train_and_evaluate(cell: Cell, saved: Path | None) -> Trained:
     train_s = time.perf_counter() - started
     curves = [{"config_id": -1, "overrides": {}, "history": result.history}]
     policy = from_fit(learner, result.state, tuple(seeds), {"suite": suite.to_json()})
-    return suite.evaluate(policy, cell), train_s, curves, None
+    return (
+        suite.evaluate(policy, cell, None if saved is None else saved / EVALUATION_FOLDER),
+        train_s,
+        curves,
+        None,
+    )
 
 
 def _check_finite(history: list[dict[str, Any]]) -> None:
@@ -263,6 +268,10 @@ def _read_configs(path: Path) -> dict[str, Any]:
 PARTIAL_FOLDER = "partial"
 """Beside a results table: ``partial/<config_hash>/``, the configs a selection cell has trained so
 far and the checkpoint of the training in progress; removed once the cell's rows are in the table."""
+
+
+EVALUATION_FOLDER = "evaluation"
+"""In a cell's ``partial`` folder: the rows of a long evaluation (games on pixels) finished so far."""
 
 
 def partial_folder(out: Path, cell: Cell) -> Path:

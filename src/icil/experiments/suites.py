@@ -73,8 +73,9 @@ class ExperimentSuite(ABC):
         """Each run's training transitions (run ``r`` at index ``r``)."""
 
     @abstractmethod
-    def evaluate(self, policy: Policy, cell: Cell) -> list[Row]:
-        """Results-table rows of each run's policy in each of the cell's evaluation environments."""
+    def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
+        """Results-table rows of each run's policy in each of the cell's evaluation environments.
+        An evaluation that takes hours keeps its finished rows in ``saved`` and resumes from them."""
 
     def reference_rows(self, cell: Cell) -> list[Row] | None:
         """The rows of a reference method's cell; None where the cell's method is learnt."""
@@ -113,7 +114,7 @@ class ControlExperiment(ExperimentSuite):
     def training_data(self, cell: Cell) -> list[Transitions]:
         return [demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
 
-    def evaluate(self, policy: Policy, cell: Cell) -> list[Row]:
+    def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
         from icil.evaluate import evaluate_policy
 
         return rollout_rows(evaluate_policy(policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes))
@@ -162,10 +163,12 @@ class PixelExperiment(ExperimentSuite):
     def training_data(self, cell: Cell) -> list[FrameTransitions]:
         return [frame_demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
 
-    def evaluate(self, policy: Policy, cell: Cell) -> list[Row]:
+    def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
         from icil.evaluate_frames import evaluate_frame_policy
 
-        frame = evaluate_frame_policy(policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes)
+        frame = evaluate_frame_policy(
+            policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes, saved=saved
+        )
         return rollout_rows(frame.rename(columns={"camera_degrees": "factors"}))  # the camera is the factor
 
 
@@ -213,7 +216,7 @@ class ClinicalExperiment(ExperimentSuite):
     def training_data(self, cell: Cell) -> list[Transitions]:
         return [c.train for c in self.cohorts(cell)]
 
-    def evaluate(self, policy: Policy, cell: Cell) -> list[Row]:
+    def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
         return clinical_rows(table2.policy_rows(policy, self.cohorts(cell), cell.eval_envs))
 
     def reference_rows(self, cell: Cell) -> list[Row] | None:
