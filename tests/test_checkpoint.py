@@ -53,31 +53,38 @@ def whole(icil_learner, cartpole_data):
     return fit(icil_learner, [cartpole_data], [0, 1], chunk_steps=CHUNK, on_state=probe)
 
 
+def icil_fit(learner, data, checkpoint: TrainingCheckpoint, seeds=(0, 1), on_chunk=None):
+    """ICIL's fit with the probe's scores and a checkpoint; ``on_chunk`` may stop it."""
+    return fit(
+        learner,
+        [data],
+        list(seeds),
+        chunk_steps=CHUNK,
+        on_chunk=on_chunk,
+        on_state=probe,
+        checkpoint=checkpoint,
+    )
+
+
 def test_a_fit_stopped_in_its_second_phase_resumes_to_the_same_numbers(
     icil_learner, cartpole_data, whole, tmp_path
 ):
-    checkpoint = TrainingCheckpoint(tmp_path / "training", every_s=0.0)  # a save after every chunk
-    with pytest.raises(Stopped):
-        fit(
+    folder = tmp_path / "training"
+    with pytest.raises(Stopped):  # saved after every chunk
+        icil_fit(
             icil_learner,
-            [cartpole_data],
-            [0, 1],
-            chunk_steps=CHUNK,
+            cartpole_data,
+            TrainingCheckpoint(folder, 0.0),
             on_chunk=stop_at("policy", 2 * CHUNK),
-            on_state=probe,
-            checkpoint=checkpoint,
         )
-    progress = json.loads((tmp_path / "training" / PROGRESS_FILE).read_text())
+    progress = json.loads((folder / PROGRESS_FILE).read_text())
     assert (progress["phase_index"], progress["steps_done"]) == (1, 2 * CHUNK)  # saved before the stop
     seen = []
-    resumed = fit(
+    resumed = icil_fit(
         icil_learner,
-        [cartpole_data],
-        [0, 1],
-        chunk_steps=CHUNK,
+        cartpole_data,
+        TrainingCheckpoint(folder, 0.0),
         on_chunk=lambda phase, done, total, metrics: seen.append((phase, done)),
-        on_state=probe,
-        checkpoint=TrainingCheckpoint(tmp_path / "training", every_s=0.0),
     )
     assert seen == [("policy", 3 * CHUNK)]  # only the chunk after the save
     assert_same_fit(resumed, whole)  # the restored history keeps the probe's scores too
@@ -90,38 +97,18 @@ def test_a_checkpoint_of_other_training_or_one_that_does_not_read_back_is_ignore
 ):
     folder = tmp_path / "training"
     with pytest.raises(Stopped):
-        fit(
-            icil_learner,
-            [cartpole_data],
-            [0, 1],
-            chunk_steps=CHUNK,
-            on_chunk=stop_at("policy", CHUNK),
-            checkpoint=TrainingCheckpoint(folder, every_s=0.0),
+        icil_fit(
+            icil_learner, cartpole_data, TrainingCheckpoint(folder, 0.0), on_chunk=stop_at("policy", CHUNK)
         )
     assert (folder / ARRAYS_FILE).is_file()
     other_seeds = [0, 2]
     fresh = fit(icil_learner, [cartpole_data], other_seeds, chunk_steps=CHUNK, on_state=probe)
-    again = fit(
-        icil_learner,
-        [cartpole_data],
-        other_seeds,
-        chunk_steps=CHUNK,
-        on_state=probe,
-        checkpoint=TrainingCheckpoint(folder, every_s=3600.0),
-    )
+    again = icil_fit(icil_learner, cartpole_data, TrainingCheckpoint(folder, 3600.0), seeds=other_seeds)
     assert_same_fit(again, fresh)  # another training's save: trained from the first update
     # the end of each phase is saved even when the clock is not due; now spoil the arrays
     assert json.loads((folder / PROGRESS_FILE).read_text())["steps_done"] == ICIL_FAST["steps"]
     (folder / ARRAYS_FILE).write_bytes(b"not an npz")
-    spoilt = fit(
-        icil_learner,
-        [cartpole_data],
-        [0, 1],
-        chunk_steps=CHUNK,
-        on_state=probe,
-        checkpoint=TrainingCheckpoint(folder),
-    )
-    assert_same_fit(spoilt, whole)
+    assert_same_fit(icil_fit(icil_learner, cartpole_data, TrainingCheckpoint(folder)), whole)
 
 
 def test_runs_in_several_padded_groups_resume_to_the_same_numbers(cartpole_data, tmp_path):
