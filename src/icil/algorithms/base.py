@@ -398,8 +398,8 @@ def fit(
         resumed = checkpoint.load([(state, keys) for state, keys, _ in groups])
         if resumed is not None:
             groups = [
-                (*jax.device_put(saved, devices[j % len(devices)]), data)
-                for j, (saved, (_, _, data)) in enumerate(zip(resumed.groups, groups, strict=True))
+                (*jax.device_put(saved, devices[j % len(devices)]), group_data)
+                for j, (saved, (_, _, group_data)) in enumerate(zip(resumed.groups, groups, strict=True))
             ]
             history, seconds = resumed.history, resumed.seconds
             first_phase, first_step = resumed.phase_index, resumed.steps_done
