@@ -498,7 +498,18 @@ TRAIN_CASES = {name: (name, TRAIN_OVERRIDES.get(name, {})) for name in BASELINES
 }
 
 
-@pytest.mark.parametrize(("name", "overrides"), TRAIN_CASES.values(), ids=TRAIN_CASES.keys())
+# ValueDICE-IRM's case is the slowest (17 s); its loss is tested above
+# (test_valuedice_irm_adds_the_orthogonal_regulariser_inside_the_rescaling), and `pytest -m slow` trains it.
+SLOW_TRAIN_CASES = {"valuedice-irm"}
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        pytest.param(*case, id=key, marks=[pytest.mark.slow] if key in SLOW_TRAIN_CASES else [])
+        for key, case in TRAIN_CASES.items()
+    ],
+)
 def test_method_trains_on_a_separable_problem_and_saves(name, overrides, tmp_path):
     data = separable_data()
     method = build_method(name, DataSpec.of(data), {"steps": 300, **overrides})

@@ -12,6 +12,7 @@ import pytest
 
 from icil.algorithms import METHODS, DataSpec, build_method, fit, get_method
 from icil.algorithms.base import Batch
+from icil.algorithms.checkpoint import TrainingCheckpoint
 from icil.algorithms.icil import ICIL, ICILConfig, _compiled_init, apply_per_env
 from icil.data import Transitions
 from icil.errors import IcilError
@@ -329,11 +330,30 @@ def test_icil_fits_a_separable_problem(trained) -> None:
         assert np.isfinite(last[key]).all()
 
 
-def test_a_seed_gives_identical_parameters_twice(data, trained) -> None:
+def test_a_seed_gives_identical_parameters_twice_even_stopped_and_resumed(data, trained, tmp_path) -> None:
+    """The second fit is stopped after its first policy chunk and resumed from its checkpoint,
+    past the end of the energy phase (``tests/test_checkpoint.py`` has the rest of checkpointing)."""
     method, first = trained
-    second = fit(method, [data], seeds=[0, 1], chunk_steps=100)
+
+    def stop(phase: str, done: int, total: int, metrics: dict) -> None:
+        if phase == "policy":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(method, [data], [0, 1], 100, on_chunk=stop, checkpoint=TrainingCheckpoint(tmp_path, 0.0))
+    seen = []
+    second = fit(
+        method,
+        [data],
+        seeds=[0, 1],
+        chunk_steps=100,
+        on_chunk=lambda phase, done, total, metrics: seen.append((phase, done)),
+        checkpoint=TrainingCheckpoint(tmp_path),
+    )
+    assert seen == [("policy", 200)]  # the energy phase and the first policy chunk were read back
     for a, b in zip(jax.tree.leaves(first.state), jax.tree.leaves(second.state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert second.history == first.history and set(second.seconds) == {"energy", "policy"}
     # Different seeds give different runs.
     assert not np.array_equal(
         np.asarray(jax.tree.leaves(first.state.nets.params["phi"])[0][0]),
