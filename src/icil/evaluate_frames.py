@@ -51,8 +51,9 @@ def evaluate_frame_policy(
         first_game = int(
             np.random.SeedSequence([seed, EVAL_SEED_OFFSET]).generate_state(1)[0] % EVAL_SEED_OFFSET
         )
+        params = _params_digest(one)
         for env, degrees in cameras.items():
-            key = _row_key(one, suite, episodes, first_game, degrees, trained_steps)
+            key = _row_key(params, suite, episodes, first_game, degrees, trained_steps)
             kept = _kept_row(saved, run, env, key)
             if kept is not None:
                 rows.append(kept)
@@ -85,12 +86,17 @@ def evaluate_frame_policy(
     return pd.DataFrame(rows)
 
 
-def _row_key(one: Policy, suite: PixelSuite, episodes: int, first_game: int, degrees: float, steps) -> str:
-    """What a row's games depend on: the run's parameters, the suite, the games and the expert."""
+def _params_digest(one: Policy) -> str:
+    """SHA-256 of one run's parameters: a kept row is read back only for the policy that played it."""
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves(one.params):
         digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
-    described = [suite.to_json(), episodes, first_game, degrees, steps, digest.hexdigest()]
+    return digest.hexdigest()
+
+
+def _row_key(params: str, suite: PixelSuite, episodes: int, first_game: int, degrees: float, steps) -> str:
+    """What a row's games depend on: the run's parameters, the suite, the games and the expert."""
+    described = [suite.to_json(), episodes, first_game, degrees, steps, params]
     return hashlib.sha256(json.dumps(described, sort_keys=True, default=str).encode()).hexdigest()
 
 

@@ -138,7 +138,7 @@ class TrainingCheckpoint:
             with np.load(io.BytesIO(arrays), allow_pickle=False) as saved:
                 leaves = [saved[f"leaf_{i}"] for i in range(progress["n_leaves"])]
             if len(leaves) != len(template) or any(
-                leaf.shape != np.shape(t) or leaf.dtype != np.asarray(t).dtype
+                leaf.shape != t.shape or leaf.dtype != t.dtype  # no copy of the template to the host
                 for leaf, t in zip(leaves, template, strict=True)
             ):
                 return None
