@@ -21,10 +21,10 @@ class Stopped(Exception):
     """Stands for a sweep killed between two chunks."""
 
 
-def stop_at(step: int):
+def stop_at(step: int, stop: type[BaseException] = Stopped):
     def on_chunk(phase: str, done: int, total: int, metrics: dict[str, float]) -> None:
         if done == step:
-            raise Stopped
+            raise stop
 
     return on_chunk
 
@@ -83,4 +83,18 @@ def test_a_checkpoint_of_other_training_or_one_that_does_not_read_back_is_ignore
     # the end of a phase is saved even when the clock is not due; now spoil the arrays
     assert json.loads((tmp_path / PROGRESS_FILE).read_text())["steps_done"] == STEPS
     (tmp_path / ARRAYS_FILE).write_bytes(b"not an npz")
+    assert_same_fit(bc_fit(bc, cartpole_data, TrainingCheckpoint(tmp_path)), whole)
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, SystemExit])  # Ctrl-C; SIGTERM in the CLI and workers
+def test_a_stopped_fit_keeps_its_last_finished_chunk_though_no_save_was_due(
+    bc, cartpole_data, whole, tmp_path, stop
+):
+    with pytest.raises(stop):
+        bc_fit(
+            bc, cartpole_data, TrainingCheckpoint(tmp_path, every_s=3600.0), on_chunk=stop_at(2 * CHUNK, stop)
+        )
+    progress = json.loads((tmp_path / PROGRESS_FILE).read_text())
+    assert (progress["phase_index"], progress["steps_done"]) == (0, 2 * CHUNK)
+    assert [entry["step"] for entry in progress["history"]] == [CHUNK, 2 * CHUNK]
     assert_same_fit(bc_fit(bc, cartpole_data, TrainingCheckpoint(tmp_path)), whole)

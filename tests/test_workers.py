@@ -1,5 +1,6 @@
 """Worker processes end with the process that started them, however it ends."""
 
+import json
 import os
 import signal
 import subprocess
@@ -53,6 +54,54 @@ def test_a_busy_worker_ends_when_its_parent_is_killed(tmp_path):
     parent.send_signal(signal.SIGKILL)  # no clean-up runs in the parent
     parent.wait()
     assert wait_until_gone([worker_pid], 10) == []
+
+
+TRAINING_WORKER = """
+from pathlib import Path
+from icil.algorithms import build_method, fit
+from icil.algorithms.base import DataSpec
+from icil.algorithms.checkpoint import TrainingCheckpoint
+from icil.collect import collect
+from icil.suites import get_suite
+from icil.workers import serve
+
+def train(folder):
+    data = collect(get_suite("cartpole"), n_traj=1, seed=0)
+    bc = build_method("bc", DataSpec.of(data), {"steps": 10**8})
+    chunks = Path(folder) / "chunks"
+    fit(bc, [data], [0], chunk_steps=50, checkpoint=TrainingCheckpoint(Path(folder) / "training", every_s=3600),
+        on_chunk=lambda phase, done, total, metrics: chunks.write_text(str(done)))
+
+serve(train)
+"""
+
+
+def test_an_interrupted_worker_keeps_its_training_to_the_last_finished_chunk(tmp_path, monkeypatch):
+    from icil.algorithms.checkpoint import PROGRESS_FILE
+    from icil.workers import WorkerProcess
+
+    (tmp_path / "training_worker.py").write_text(TRAINING_WORKER)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), *sys.path]))
+    worker = WorkerProcess("training_worker")
+    chunks = tmp_path / "chunks"
+    try:
+        worker.send(str(tmp_path))
+        deadline = time.time() + 120
+        while not (chunks.exists() and chunks.read_text() and int(chunks.read_text()) >= 100):
+            assert time.time() < deadline and worker.process.poll() is None, "the worker never trained"
+            time.sleep(0.2)
+        seen = int(chunks.read_text())
+        started = time.time()
+        worker.interrupt()
+    finally:
+        worker.process.kill()
+    # it ended itself (not killed at the end of the grace), having saved though its clock was not due
+    assert worker.process.returncode == 128 + signal.SIGTERM and time.time() - started < 20
+    progress = json.loads((tmp_path / "training" / PROGRESS_FILE).read_text())
+    assert (
+        progress["phase_index"] == 0 and progress["steps_done"] >= seen and progress["steps_done"] % 50 == 0
+    )
+    assert progress["history"][-1]["step"] == progress["steps_done"]
 
 
 def children_of(pid: int) -> list[int]:

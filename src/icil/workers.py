@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -23,6 +24,8 @@ from typing import Any
 from icil.errors import IcilError
 
 STOP = ("stop",)
+INTERRUPT_GRACE_S = 30.0
+"""How long an interrupted worker may take to save its work before it is killed."""
 
 
 def available_cores() -> int:
@@ -105,6 +108,19 @@ class WorkerProcess:
             f"{f' with exit code {code}' if code is not None else ''} ({type(error).__name__})"
         )
 
+    def interrupt(self, grace_s: float = INTERRUPT_GRACE_S) -> None:
+        """End a busy worker whose answer is no longer wanted: SIGTERM, so that it keeps what it
+        can (a training's last finished chunk), then a kill if it is not gone in ``grace_s``."""
+        with contextlib.suppress(OSError):
+            self.connection.close()
+        with contextlib.suppress(ProcessLookupError):
+            self.process.terminate()
+        try:
+            self.process.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+
     def stop(self, timeout: float = 10) -> None:
         """Ask the worker to finish and wait ``timeout`` seconds for it; kill it after that
         (``timeout=0``: at once, for a worker whose answer is no longer wanted)."""
@@ -133,16 +149,30 @@ def _exit_when_orphaned(parent: int) -> None:
     os._exit(1)
 
 
+def _raise_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def serve(handle: Callable[[Any], Any]) -> None:
-    """A worker's main loop: answer each message with ``handle(message)`` until ``STOP``."""
+    """A worker's main loop: answer each message with ``handle(message)`` until ``STOP``.
+
+    SIGTERM (``WorkerProcess.interrupt``) and Ctrl-C unwind the work in hand, so that a training
+    keeps its last finished chunk (``fit``'s checkpoint), and then end the worker at once.
+    """
     connection = Connection(int(sys.argv[1]))
     # the parent's pid from the parent itself: it may already be gone by the time this line runs
     threading.Thread(target=_exit_when_orphaned, args=(int(sys.argv[2]),), daemon=True).start()
-    while True:
-        try:
-            message = connection.recv()
-        except EOFError:  # the parent is gone
-            return
-        if message == STOP:
-            return
-        connection.send(handle(message))
+    signal.signal(signal.SIGTERM, _raise_on_sigterm)
+    try:
+        while True:
+            try:
+                message = connection.recv()
+            except EOFError:  # the parent is gone
+                return
+            if message == STOP:
+                return
+            connection.send(handle(message))
+    except KeyboardInterrupt:
+        os._exit(128 + signal.SIGINT)
+    except SystemExit as stop:  # without waiting for the threads of the abandoned work
+        os._exit(stop.code if isinstance(stop.code, int) else 1)

@@ -403,7 +403,8 @@ def fit(
             ]
             history, seconds = resumed.history, resumed.seconds
             first_phase, first_step = resumed.phase_index, resumed.steps_done
-    with ThreadPoolExecutor(max_workers=len(devices), thread_name_prefix="icil-device") as pool:
+    pool = ThreadPoolExecutor(max_workers=len(devices), thread_name_prefix="icil-device")
+    try:
         for index, phase in enumerate(phases[first_phase:], start=first_phase):
             started = time.perf_counter() - seconds.get(phase.name, 0.0)
 
@@ -424,6 +425,8 @@ def fit(
                 None if checkpoint is None else _Saver(checkpoint, save),
             )
             seconds[phase.name] = time.perf_counter() - started
+    finally:  # a stopped fit does not wait for the chunk in flight: its last finished one is saved
+        pool.shutdown(wait=False, cancel_futures=True)
     state = _joined_state(groups, len(seeds))
     return FitResult(state=state, history=[_without_padding(e, len(seeds)) for e in history], seconds=seconds)
 
@@ -507,27 +510,48 @@ def _run_phase(
     each wait on their own device's program run side by side, the GIL released while they wait.)
     """
     on_chunk, on_state, on_history = hooks
-    done, chunk_steps = steps
+    first, chunk_steps = steps
     chunk = min(chunk_steps, phase.steps)
-    while done < phase.steps:
-        length = min(chunk, phase.steps - done)
-        outputs = _on_every_device(_chunk_program(method, phase, length), groups, done, n_devices, pool)
-        groups = [(state, keys, data) for (state, keys, _), (_, _, data) in zip(outputs, groups, strict=True)]
-        done += length
-        means = {
-            name: np.concatenate([np.asarray(out[2][name]) for out in outputs]) for name in outputs[0][2]
-        }
-        history.append({"phase": phase.name, "step": done, **{k: v.tolist() for k, v in means.items()}})
-        if on_state is not None:
-            scores = on_state(phase.name, done, _joined_state(groups, n_runs))
-            history[-1].update({name: list(values) for name, values in (scores or {}).items()})
-        if saver is not None and (done == phase.steps or saver.checkpoint.due()):
-            saver.save(done, groups)  # before the hooks that show progress, which a Ctrl-C may stop
-        if on_chunk is not None:
-            on_chunk(phase.name, done, phase.steps, {k: float(v[0]) for k, v in means.items()})
-        if on_history is not None:
-            on_history(_without_padding(history[-1], n_runs))
-    return groups
+    finished = (first, groups)  # the last chunk whose state and history entry are both complete
+    saved = first
+    try:
+        while finished[0] < phase.steps:
+            done, groups = finished
+            length = min(chunk, phase.steps - done)
+            outputs = _on_every_device(_chunk_program(method, phase, length), groups, done, n_devices, pool)
+            groups = [(s, k, data) for (s, k, _), (_, _, data) in zip(outputs, groups, strict=True)]
+            done += length
+            means = {
+                name: np.concatenate([np.asarray(out[2][name]) for out in outputs]) for name in outputs[0][2]
+            }
+            entry = {"phase": phase.name, "step": done, **{k: v.tolist() for k, v in means.items()}}
+            if on_state is not None:
+                scores = on_state(phase.name, done, _joined_state(groups, n_runs))
+                entry.update({name: list(values) for name, values in (scores or {}).items()})
+            history.append(entry)
+            finished = (done, groups)
+            if saver is not None and (done == phase.steps or saver.checkpoint.due()):
+                saver.save(*finished)  # before the hooks that show progress, which a Ctrl-C may stop
+                saved = done
+            if on_chunk is not None:
+                on_chunk(phase.name, done, phase.steps, {k: float(v[0]) for k, v in means.items()})
+            if on_history is not None:
+                on_history(_without_padding(entry, n_runs))
+    except (KeyboardInterrupt, SystemExit):  # Ctrl-C, or SIGTERM (the CLI and workers raise SystemExit)
+        if saver is not None and finished[0] > saved:
+            _save_on_stop(saver, finished, history, phase.name)
+        raise
+    return finished[1]
+
+
+def _save_on_stop(saver: _Saver, finished: tuple[int, list[Group]], history: list, phase: str) -> None:
+    """Keep the last finished chunk of a stopped fit, though no save was due: the training since
+    the last save is not lost. A stop that came after a chunk's history entry was appended but
+    before the chunk was marked finished drops that entry, so state and history agree."""
+    done, _ = finished
+    if history and (history[-1]["phase"], history[-1]["step"]) != (phase, done):
+        history.pop()
+    saver.save(*finished)
 
 
 class _Saver(NamedTuple):

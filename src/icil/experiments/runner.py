@@ -456,7 +456,10 @@ def _run_local(
                     worker.send((busy[worker], saved(busy[worker])))
     finally:
         for worker in workers:  # a worker still busy here was interrupted: its cell is not wanted
-            worker.stop(timeout=0 if worker in busy else 10)
+            if worker in busy:
+                worker.interrupt()  # it keeps its training's last finished chunk, to resume from
+            else:
+                worker.stop()
 
 
 def _run_ray(cells: Sequence[Cell], address: str | None) -> Iterator[tuple[Cell, CellOutput]]:
