@@ -115,19 +115,17 @@ class WorkerProcess:
             self.connection.close()
         with contextlib.suppress(ProcessLookupError):
             self.process.terminate()
-        try:
-            self.process.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
+        self._wait_or_kill(grace_s)
 
     def stop(self, timeout: float = 10) -> None:
-        """Ask the worker to finish and wait ``timeout`` seconds for it; kill it after that
-        (``timeout=0``: at once, for a worker whose answer is no longer wanted)."""
+        """Ask the worker to finish and wait ``timeout`` seconds for it; kill it after that."""
         with contextlib.suppress(OSError):
             self.connection.send(STOP)
         with contextlib.suppress(OSError):
             self.connection.close()
+        self._wait_or_kill(timeout)
+
+    def _wait_or_kill(self, timeout: float) -> None:
         try:
             self.process.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
