@@ -170,7 +170,8 @@ def test_ablation_switches_remove_a_terms_gradient(data, switch, term) -> None:
     assert nonzero_groups(grads["pi"]) == {"phi", "pi"}
 
 
-@pytest.mark.parametrize("quirks", ["paper", pytest.param("official", marks=pytest.mark.slow)])
+@pytest.mark.slow  # about 30 s; in CI each term's routing (above) and a whole fit (below) are checked
+@pytest.mark.parametrize("quirks", ["paper", "official"])
 def test_update_steps_every_group_with_the_sum_of_its_terms(data, quirks) -> None:
     """One Adam step on the summed term gradients; phi and pi take a second step in official mode."""
     method = make(data, quirks=quirks)
