@@ -512,11 +512,12 @@ def _run_phase(
     on_chunk, on_state, on_history = hooks
     first, chunk_steps = steps
     chunk = min(chunk_steps, phase.steps)
-    finished = (first, groups)  # the last chunk whose state and history entry are both complete
+    # the last chunk whose state and history entry are both complete: (updates, groups, entries)
+    finished = (first, groups, len(history))
     saved = first
     try:
         while finished[0] < phase.steps:
-            done, groups = finished
+            done, groups, _ = finished
             length = min(chunk, phase.steps - done)
             outputs = _on_every_device(_chunk_program(method, phase, length), groups, done, n_devices, pool)
             groups = [(s, k, data) for (s, k, _), (_, _, data) in zip(outputs, groups, strict=True)]
@@ -529,29 +530,21 @@ def _run_phase(
                 scores = on_state(phase.name, done, _joined_state(groups, n_runs))
                 entry.update({name: list(values) for name, values in (scores or {}).items()})
             history.append(entry)
-            finished = (done, groups)
+            finished = (done, groups, len(history))
             if saver is not None and (done == phase.steps or saver.checkpoint.due()):
-                saver.save(*finished)  # before the hooks that show progress, which a Ctrl-C may stop
+                saver.save(done, groups)  # before the hooks that show progress, which a Ctrl-C may stop
                 saved = done
             if on_chunk is not None:
                 on_chunk(phase.name, done, phase.steps, {k: float(v[0]) for k, v in means.items()})
             if on_history is not None:
                 on_history(_without_padding(entry, n_runs))
     except (KeyboardInterrupt, SystemExit):  # Ctrl-C, or SIGTERM (the CLI and workers raise SystemExit)
-        if saver is not None and finished[0] > saved:
-            _save_on_stop(saver, finished, history, phase.name)
+        done, groups, entries = finished
+        if saver is not None and done > saved:  # the training since the last save is kept
+            del history[entries:]  # an entry appended for a chunk the stop came before marking finished
+            saver.save(done, groups)
         raise
     return finished[1]
-
-
-def _save_on_stop(saver: _Saver, finished: tuple[int, list[Group]], history: list, phase: str) -> None:
-    """Keep the last finished chunk of a stopped fit, though no save was due: the training since
-    the last save is not lost. A stop that came after a chunk's history entry was appended but
-    before the chunk was marked finished drops that entry, so state and history agree."""
-    done, _ = finished
-    if history and (history[-1]["phase"], history[-1]["step"]) != (phase, done):
-        history.pop()
-    saver.save(*finished)
 
 
 class _Saver(NamedTuple):
