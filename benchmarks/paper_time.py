@@ -10,7 +10,8 @@ interrupted measurement resumes at the first unfinished command; one that was in
 started again from scratch, so that every recorded time is one uninterrupted run. For each finished
 command the rows are compared with the committed table under ``results/`` (the largest and median
 absolute difference of the mean normalized return, or AUC for table 2, per method, N, k, ablation
-and environment). Prints a markdown table with the total against the three-hour target.
+and environment; how many groups are the same numbers and which methods differ). Prints a markdown
+table with the total against the three-hour target.
 
 Each command records the host it ran on (``benchmarks/machine.py``: CPU model, cores, vector
 extensions, a one-core matmul rate). The project's machine is not always the same host, so a
@@ -47,6 +48,7 @@ COMMANDS: dict[str, tuple[list[str], str]] = {
     "table2-paper": (["table2-paper"], "table2/paper/icu-hospitals"),
 }
 KEYS = ["method", "n_traj", "n_spurious", "ablation", "env"]
+IDENTICAL = 1e-6  # a mean this close to the committed one is the same numbers (the CSV rounds them)
 
 
 def cpu_seconds_of_children() -> float:
@@ -92,12 +94,15 @@ def compare_with_committed(name: str, out: Path, quick: bool) -> dict:
     keys = [k for k in KEYS if k in measured and k in reference]
     means = [frame[frame["status"] == "ok"].groupby(keys)[metric].mean() for frame in (measured, reference)]
     difference = (means[0] - means[1]).abs().dropna()
+    differing = difference[difference > IDENTICAL]
     return {
         "compared_with": f"results/{committed}/results.csv",
         "metric": metric,
         "groups": len(difference),
+        "identical_groups": len(difference) - len(differing),
         "max_abs_diff": round(float(difference.max()), 4),
         "median_abs_diff": round(float(difference.median()), 4),
+        "methods_that_differ": sorted(set(differing.index.get_level_values("method"))),
     }
 
 

@@ -292,9 +292,9 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
 
 
 def test_the_report_names_the_methods_that_do_not_fit_their_training_environment(tmp_path):
-    def rows(method: str, n_traj: int, train0: float) -> list[dict]:
+    def rows(method: str, n_traj: int, train0: float, experiment: str = "figure3") -> list[dict]:
         base = {column: "" for column in COLUMNS}
-        base.update(experiment="figure3", suite="cartpole", method=method, n_traj=n_traj, n_spurious=3)
+        base.update(experiment=experiment, suite="cartpole", method=method, n_traj=n_traj, n_spurious=3)
         base.update(ablation="full", config_hash=f"{method}{n_traj}", status="ok", test_factors="1 1 1")
         return [
             {**base, "run": run, "env": env, "return": 1.0, "normalized_return": value}
@@ -317,6 +317,14 @@ def test_the_report_names_the_methods_that_do_not_fit_their_training_environment
     pd.DataFrame([r for r in frame if r["method"] == "bc"], columns=list(COLUMNS)).to_csv(table, index=False)
     report_directory(tmp_path)
     assert "Every method reaches 0.9 in train0 at every N." in (table.parent / "report.md").read_text()
+
+    figure6 = tmp_path / "train-test" / "cartpole" / "results.csv"  # figure 6 has train0 rows too
+    figure6.parent.mkdir(parents=True)
+    rows_6 = [*rows("bc", 1, 1.0, "train-test"), *rows("icil", 1, 0.85, "train-test")]
+    pd.DataFrame(rows_6, columns=list(COLUMNS)).to_csv(figure6, index=False)
+    report_directory(tmp_path)
+    text = (figure6.parent / "report.md").read_text()
+    assert "Below 0.9 in train0, so not fitting their own training data: ICIL (N = 1)." in text
 
 
 def test_the_report_lists_methods_in_registry_order_whatever_order_the_table_has(tmp_path):

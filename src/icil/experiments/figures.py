@@ -246,7 +246,8 @@ def _draw_one(experiment: str, suite: str, frame: pd.DataFrame, path: Path, titl
         for method in methods:
             part = table[table["method"] == method]
             lines += [f"### {_name(method)}", "", *_markdown(part, "env", "n_traj"), ""]
-        return "\n".join(lines)
+        train0 = table[table["env"] == "train0"]
+        return "\n".join(lines + _not_fitting(train0.assign(method=train0["method"].map(_name)), "method"))
     if experiment == "noise":
         table = summarize(test, ["method", "n_spurious"])
         figure, axis = plt.subplots(figsize=(5.0, 3.6))
