@@ -48,7 +48,7 @@ COMMANDS: dict[str, tuple[list[str], str]] = {
     "table2-paper": (["table2-paper"], "table2/paper/icu-hospitals"),
 }
 KEYS = ["method", "n_traj", "n_spurious", "ablation", "env"]
-IDENTICAL = 1e-6  # a mean this close to the committed one is the same numbers (the CSV rounds them)
+IDENTICAL = 1e-6  # a mean this close to the committed one comes from the same per-run numbers
 
 
 def cpu_seconds_of_children() -> float:
