@@ -314,6 +314,9 @@ FITS = 0.9
 
 
 def _not_fitting(train0: pd.DataFrame, series: str) -> list[str]:
+    """Which series fall below ``FITS`` in train0; nothing where the table has no train0 rows."""
+    if train0.empty:
+        return []
     low = train0[train0["mean"] < FITS]
     if low.empty:
         return [f"Every {series} reaches {FITS} in train0 at every N.", ""]
