@@ -683,7 +683,8 @@ def reproduce(
         str,
         typer.Argument(
             help="figure3, figure3-selected, ablations, train-test, noise, table2-calibration, table2 "
-            "(on the calibration's chosen variant), table2-paper or table2-25"
+            "(on the calibration's chosen variant), table2-paper, table2-25, calibration --suite S (a "
+            "control suite's spurious variants) or calibrated --suite S (the benchmark on its chosen variant)"
         ),
     ],
     suite: Annotated[
@@ -739,8 +740,9 @@ def reproduce(
 ) -> None:
     """Run one of the paper's experiments (resumable), then draw its figures and report."""
     from icil.experiments.calibration import CALIBRATION, CHOICE_FILE, read_choice_line, write_calibration
+    from icil.experiments.control_calibration import write_calibration as write_control_calibration
     from icil.experiments.figures import report_directory
-    from icil.experiments.grid import experiment_folder, load_grid
+    from icil.experiments.grid import CONTROL_CALIBRATIONS, experiment_folder, load_grid
     from icil.experiments.runner import run_grid
     from icil.io import check_output_directory, output_lock, resolve_inside
     from icil.progress import sweep_progress
@@ -792,6 +794,10 @@ def reproduce(
         root = resolve_inside(out, *experiment_folder(CALIBRATION))
         written += write_calibration(root)
         console.print(read_choice_line(root / CHOICE_FILE), highlight=False)
+    if grid.experiment in CONTROL_CALIBRATIONS:  # the pre-registered choice of a control suite's variant
+        root = resolve_inside(out, *experiment_folder(grid.experiment))
+        written += write_control_calibration(root)
+        console.print(read_choice_line(root / CHOICE_FILE).replace("table 2", root.name), highlight=False)
     console.print("tables: " + ", ".join(str(t) for t in tables))
     console.print("figures and reports: " + ", ".join(str(w) for w in written))
 

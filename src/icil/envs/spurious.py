@@ -4,10 +4,15 @@ The expert acts on the raw state ``s`` (dimension d). Environment ``e`` records
 
     x = [s + eta,  spurious_e(s),  id_e]
 
-with ``eta ~ N(0, noise_std^2)`` on the last 3 dimensions of ``s``, and ``k`` spurious variables
-built from the noise-free last three dimensions of ``s``, cycled (``s[-3], s[-2], s[-1], s[-3], ...``):
-either multiplied elementwise by factors ``m_e`` (``m_e * s[-3:]``) or, in the official protocol,
-mixed by a ``k x k`` matrix (``s[-3:] @ W_e``).
+with ``eta ~ N(0, noise_std^2)`` on the copied dimensions of ``s`` (the paper's: the last 3), and
+``k`` spurious variables built from the noise-free copied dimensions, cycled (``s[-3], s[-2], s[-1],
+s[-3], ...``): either multiplied elementwise by factors ``m_e`` (``m_e * s[-3:]``) or, in the
+official protocol, mixed by a ``k x k`` matrix (``s[-3:] @ W_e``).
+
+``columns`` keeps part of the observation, for the reference rows of the control grids:
+``causal`` is ``s + eta`` alone (no copies, no identifier), ``spurious`` the copies and the
+identifier alone. The noise is drawn for every copied dimension whichever columns are kept, so a
+reference row sees exactly the columns of the full observation.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import numpy as np
 from icil.errors import IcilError
 
 NOISY_DIMS = 3
+COLUMN_SETS = ("all", "causal", "spurious")
 
 
 @dataclass(frozen=True)
@@ -32,6 +38,9 @@ class SpuriousFeatures:
     id_value: float
     include_id: bool = True
     noise_std: float = 0.001
+    copied: tuple[int, ...] | None = None
+    """The raw-state columns that are noised and copied (None: the last three)."""
+    columns: str = "all"
 
     def __post_init__(self) -> None:
         factors = np.array(self.factors, dtype=np.float64)
@@ -41,8 +50,24 @@ class SpuriousFeatures:
             )
         if self.raw_dim < NOISY_DIMS:
             raise IcilError(f"environment {self.name}: raw states need at least {NOISY_DIMS} dimensions")
+        if self.columns not in COLUMN_SETS:
+            raise IcilError(f"environment {self.name}: columns must be one of {', '.join(COLUMN_SETS)}")
+        if not (self.noise_std >= 0 and np.isfinite(self.noise_std)):
+            raise IcilError(f"environment {self.name}: noise_std must be a non-negative number")
+        copied = self.copied_columns()
+        if not copied or len(set(copied)) != len(copied) or not all(0 <= c < self.raw_dim for c in copied):
+            raise IcilError(
+                f"environment {self.name}: copied must name distinct raw-state columns 0 to "
+                f"{self.raw_dim - 1}, got {list(self.copied or ())}"
+            )
         factors.setflags(write=False)
         object.__setattr__(self, "factors", factors)
+
+    def copied_columns(self) -> tuple[int, ...]:
+        """The raw-state columns that are noised and behind the spurious copies."""
+        if self.copied is None:
+            return tuple(range(self.raw_dim - NOISY_DIMS, self.raw_dim))
+        return tuple(int(c) for c in self.copied)
 
     @property
     def n_spurious(self) -> int:
@@ -50,11 +75,14 @@ class SpuriousFeatures:
 
     @property
     def obs_dim(self) -> int:
-        return self.raw_dim + self.n_spurious + int(self.include_id)
+        causal = self.raw_dim if self.columns != "spurious" else 0
+        spurious = self.n_spurious + int(self.include_id) if self.columns != "causal" else 0
+        return causal + spurious
 
     def source_columns(self) -> np.ndarray:
-        """The raw-state column behind each spurious variable (cycling over the last three)."""
-        return self.raw_dim - NOISY_DIMS + np.arange(self.n_spurious) % NOISY_DIMS
+        """The raw-state column behind each spurious variable (cycling over the copied columns)."""
+        copied = np.array(self.copied_columns())
+        return copied[np.arange(self.n_spurious) % len(copied)]
 
     def spurious(self, states: np.ndarray) -> np.ndarray:
         """The spurious block for raw states ``(n, d)``: ``m * s[cycled]`` or ``s[cycled] @ W``."""
@@ -65,10 +93,12 @@ class SpuriousFeatures:
         """Recorded observations ``(n, obs_dim)`` for raw states ``(n, raw_dim)``."""
         states = np.asarray(states, dtype=np.float64)
         noisy = states.copy()
-        noisy[:, -NOISY_DIMS:] += rng.normal(0.0, self.noise_std, size=(len(states), NOISY_DIMS))
-        parts = [noisy, self.spurious(states)]
+        copied = list(self.copied_columns())
+        noisy[:, copied] += rng.normal(0.0, self.noise_std, size=(len(states), len(copied)))
+        spurious = [self.spurious(states)]
         if self.include_id:
-            parts.append(np.full((len(states), 1), self.id_value))
+            spurious.append(np.full((len(states), 1), self.id_value))
+        parts = {"all": [noisy, *spurious], "causal": [noisy], "spurious": spurious}[self.columns]
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     def to_json(self) -> dict:
@@ -78,6 +108,8 @@ class SpuriousFeatures:
             "id_value": self.id_value,
             "include_id": self.include_id,
             "noise_std": self.noise_std,
+            **({"copied": list(self.copied_columns())} if self.copied is not None else {}),
+            **({"columns": self.columns} if self.columns != "all" else {}),
         }
 
 

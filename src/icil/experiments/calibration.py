@@ -273,7 +273,7 @@ def load_calibration(root: Path) -> tuple[pd.DataFrame, dict[str, Variant]]:
     frames, variants = [], {}
     for table in tables:
         label = table.parent.parent.name
-        variant, n_traj = _variant_of(table, label)
+        variant, n_traj = variant_of(table, label)
         suite = get_clinical_suite(n_patients=n_traj, n_spurious=variant.n_spurious, **variant.suite_options)
         frame = read_results(table)
         role = np.where(frame["env"] == suite.test_env_name, HELD_OUT, TRAIN)
@@ -282,7 +282,7 @@ def load_calibration(root: Path) -> tuple[pd.DataFrame, dict[str, Variant]]:
     return pd.concat(frames, ignore_index=True), variants
 
 
-def _variant_of(table: Path, label: str) -> tuple[Variant, int]:
+def variant_of(table: Path, label: str) -> tuple[Variant, int]:
     """The variant of one table, from the cells in its ``configs.json`` (all of them must agree)."""
     path = table.with_name("configs.json")
     if not path.is_file():
@@ -462,8 +462,9 @@ def read_choice(path: Path) -> tuple[str, int, dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise IcilError(
-            f"{path}: not found; table 2 takes its variant from the calibration's choice: run "
-            f"'icil reproduce {CALIBRATION}' into the same --out first (or 'icil reproduce table2-paper')"
+            f"{path}: not found; the grid takes its variant from the calibration's choice: run "
+            f"'icil reproduce {CALIBRATION}' (table 2; or 'icil reproduce table2-paper') or 'icil reproduce "
+            "calibration --suite S' (a control suite) into the same --out first"
         )
     try:
         content = json.loads(path.read_text(encoding="utf-8"))
@@ -474,7 +475,7 @@ def read_choice(path: Path) -> tuple[str, int, dict[str, Any]]:
         reason = str(content.get("reason", "")).removeprefix("no variant qualifies: ")
         raise IcilError(
             f"{path}: no calibration variant qualifies under the pre-registered rule ({reason}); there is "
-            "no headline variant: see rule.md beside it, or run 'icil reproduce table2-paper'"
+            "no calibrated variant: see rule.md beside it"
         )
     try:
         return str(chosen["name"]), int(chosen["n_spurious"]), dict(chosen["suite_options"])

@@ -40,10 +40,10 @@ ABLATIONS: dict[str, dict[str, bool]] = {
     "no-energy": {"use_energy": False},
     "only-pi": {"use_inv": False, "use_dyn": False, "use_mi": False, "use_energy": False},
 }
-COLUMN_REFERENCES = {"covariates-only": "covariates", "spurious-only": "spurious"}
-"""Reference rows of the clinical suite learnt by BC, with BC's config and search space, on a subset
-of the observation columns: ``covariates-only`` ignores the spurious features perfectly,
-``spurious-only`` sees nothing else."""
+COLUMN_REFERENCES = {"covariates-only": "covariates", "causal-only": "causal", "spurious-only": "spurious"}
+"""Reference rows learnt by BC, with BC's config and search space, on a subset of the observation
+columns: ``covariates-only`` (clinical) and ``causal-only`` (control: the state without the copies
+and the identifier) ignore the spurious features perfectly, ``spurious-only`` sees nothing else."""
 SUBSET_LEARNER = "bc"
 EXPERIMENTS = (
     "figure3",
@@ -55,8 +55,13 @@ EXPERIMENTS = (
     "table2-paper",
     "table2-25",
     "table2-calibration",
+    "calibration",
+    "calibrated",
 )
+CONTROL_CALIBRATIONS = {f"calibration-{suite}": suite for suite in ("cartpole", "acrobot", "lunarlander")}
+"""The calibration grid of each control suite (``icil reproduce calibration --suite S``)."""
 EXPERIMENT_FOLDERS = {
+    **{grid: ("calibration", suite) for grid, suite in CONTROL_CALIBRATIONS.items()},
     "table2-calibration": ("table2", "calibration"),
     "table2-paper": ("table2", "paper"),
     "table2-25": ("table2", "25-actions"),
@@ -70,7 +75,7 @@ def experiment_folder(experiment: str) -> tuple[str, ...]:
     return EXPERIMENT_FOLDERS.get(experiment, (experiment,))
 
 
-SUITE_GRIDS = ("figure3-beamrider",)
+SUITE_GRIDS = ("figure3-beamrider", *CONTROL_CALIBRATIONS)
 """Built-in grids reached through an experiment's ``[suite_grids]`` (``figure3 --suite beamrider``)."""
 DEFAULT_SPACES = "figure3-selected"
 """The grid file whose ``[selection]`` search spaces ``select="train-val"`` uses for a grid without one."""
@@ -348,7 +353,7 @@ def _suite_env_names(
         names = {s.env_names for s in built}
     elif suite in TASKS:
         built = [control_suite(suite, k, options) for options in option_sets for k in n_spurious]
-        names = {(*(env.name for env in s.train_envs()), "test") for s in built}
+        names = {s.env_names for s in built}
     elif suite in PIXEL_TASKS:
         for options in option_sets:
             pixel_suite(suite, options)
@@ -370,7 +375,7 @@ def control_suite(name: str, n_spurious: int, options: dict[str, Any]) -> Any:
     except TypeError:
         raise IcilError(
             f"suite {name}: unknown suite option(s) in {sorted(options)}; a control suite takes "
-            "include_id, stride, protocol and test_factors"
+            "include_id, stride, protocol, test_factors, noise_std, copied, train_factors and test_laws"
         ) from None
 
 
@@ -451,8 +456,17 @@ def _check_suite_options(value: Any, where: str) -> None:
 
 
 def _frozen(options: dict[str, Any]) -> Options:
-    """Suite options as a sorted tuple, lists as tuples (a cell is hashable)."""
-    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in options.items()))
+    """Suite options as a sorted tuple, lists as tuples and tables as sorted pairs, at every depth
+    (a cell is hashable)."""
+    return tuple(sorted((k, _frozen_value(v)) for k, v in options.items()))
+
+
+def _frozen_value(value: Any) -> Any:
+    if isinstance(value, dict):
+        return _frozen(value)
+    if isinstance(value, list):
+        return tuple(_frozen_value(v) for v in value)
+    return value
 
 
 def _check_finite(where: str, fields: dict[str, Any]) -> None:
@@ -479,7 +493,9 @@ def load_grid(
     A grid's ``variant_from`` is read inside ``results`` (the results root, default ``results``).
     """
     path, values = _read_grid_file(experiment, file)
-    own_grid = _suites_own_grid(path, values.pop("suite_grids", {}), changes.get("suites"))
+    own_grid = _suites_own_grid(
+        path, values.pop("suite_grids", {}), changes.get("suites"), values.get("suites", ())
+    )
     if own_grid is not None:  # e.g. figure3 --suite beamrider: the pixel suite's methods and sizes
         return load_grid(own_grid, quick, None, select, n_configs, oracle, results, **changes)
     quick_values = values.pop("quick", {})
@@ -500,8 +516,10 @@ def load_grid(
     for name, value in changes.items():  # the command's options, named as its flags
         _check_field(name, value, "--" + {"suites": "suite"}.get(name, name).replace("_", "-"))
     if "variant_from" in values:
-        _use_chosen_variant(path, values, Path("results") if results is None else Path(results))
-        _check_field("variants", values["variants"], f"{path}: the variant of 'variant_from'")
+        suites = changes.get("suites") or values.get("suites") or ()
+        _use_chosen_variant(path, values, Path("results") if results is None else Path(results), suites)
+        if "variants" in values:
+            _check_field("variants", values["variants"], f"{path}: the variant of 'variant_from'")
     values.update(changes)
     for name in (*_NAME_LISTS, *_INT_LISTS):
         if name in values:
@@ -525,11 +543,18 @@ def load_grid(
         raise IcilError(f"{path}: incomplete grid ({error})") from None
 
 
-def _suites_own_grid(path: Path, suite_grids: Any, suites: Sequence[str] | None) -> str | None:
+def _suites_own_grid(
+    path: Path, suite_grids: Any, suites: Sequence[str] | None, listed: Sequence[str] = ()
+) -> str | None:
     """The built-in grid that ``suites`` (the --suite option) have in place of this one (a grid's
-    ``[suite_grids]`` table: suite -> grid name), or None where they run in this grid."""
+    ``[suite_grids]`` table: suite -> grid name), or None where they run in this grid. A grid whose
+    ``listed`` suites all have grids of their own (the calibration) needs --suite."""
     if not isinstance(suite_grids, dict):
         raise IcilError(f"{path}: 'suite_grids' must be a table of suite = grid name")
+    if not suites and listed and set(suite_grids) >= set(listed):
+        raise IcilError(
+            f"{path}: every suite runs in a grid of its own; give one with --suite ({', '.join(suite_grids)})"
+        )
     if not suites or not any(suite in suite_grids for suite in suites):
         return None
     grids = {suite_grids.get(suite) for suite in suites}
@@ -539,18 +564,34 @@ def _suites_own_grid(path: Path, suite_grids: Any, suites: Sequence[str] | None)
     return grids.pop()
 
 
-def _use_chosen_variant(path: Path, values: dict[str, Any], results: Path) -> None:
+def _use_chosen_variant(path: Path, values: dict[str, Any], results: Path, suites: Sequence[str]) -> None:
     """Replace ``variant_from`` in a grid's ``values`` by the variant (and its k) that the
     calibration's choice file names; the grid's own ``[suite_options]`` override the variant's
-    (``table2-25`` takes the chosen variant with the 25 actions)."""
+    (``table2-25`` takes the chosen variant with the 25 actions).
+
+    A ``variant_from`` with ``{suite}`` in it reads the choice of the grid's one suite (each control
+    suite has its own calibration) into the grid's suite options: the table stays
+    ``<experiment>/<suite>/``, the variant's options recorded with every cell."""
     from icil.experiments.calibration import read_choice
     from icil.io import resolve_inside
 
     given = [name for name in ("variants", "n_spurious") if name in values]
     if given:
         raise IcilError(f"{path}: '{given[0]}' and 'variant_from' exclude each other (the choice sets both)")
-    name, n_spurious, options = read_choice(resolve_inside(results, values.pop("variant_from")))
-    values["variants"] = [{"name": name, **options, **values.get("suite_options", {})}]
+    source = values.pop("variant_from")
+    per_suite = "{suite}" in source
+    if per_suite:
+        if len(suites) != 1:
+            raise IcilError(
+                f"{path}: each suite has its own calibrated variant; run one suite at a time "
+                f"(--suite {' or --suite '.join(suites) or 'cartpole'})"
+            )
+        source = source.replace("{suite}", suites[0])
+    name, n_spurious, options = read_choice(resolve_inside(results, source))
+    if per_suite:
+        values["suite_options"] = {**options, **values.get("suite_options", {})}
+    else:
+        values["variants"] = [{"name": name, **options, **values.get("suite_options", {})}]
     values["n_spurious"] = [n_spurious]
 
 

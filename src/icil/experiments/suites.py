@@ -3,8 +3,9 @@
 The runner asks a cell's suite (control, pixels or clinical) for each run's training data, for the rows of a reference method
 (the clinicians' own actions), for the results-table rows of a trained policy and for a model
 selection; it never asks which suite it has. ``experiment_suite(cell)`` is the one place that does.
-The clinical suite's column-subset reference rows (``covariates-only``, ``spurious-only``) are
-learnt by BC: the suite gives their cells the subset's columns, in training and in evaluation.
+The column-subset reference rows (clinical: ``covariates-only``, ``spurious-only``; control:
+``causal-only``, ``spurious-only``) are learnt by BC: the suite gives their cells the subset's
+columns, in training and in evaluation.
 """
 
 from __future__ import annotations
@@ -95,18 +96,26 @@ def demonstrations(suite: ControlSuite, n_traj: int, run: int) -> Transitions:
     return collect(suite, n_traj, seed=run)
 
 
+CONTROL_REFERENCES = ("causal-only", "spurious-only")
+
+
 @dataclass(frozen=True)
 class ControlExperiment(ExperimentSuite):
-    """A control suite: demonstrations of its expert per run, scored by rollouts."""
+    """A control suite: demonstrations of its expert per run, scored by rollouts. A reference row's
+    cell sees the suite through its columns (``causal`` or ``spurious``), in training and in rollouts."""
 
     suite: ControlSuite
     kind: ClassVar[str] = "control"
     supports_selection: ClassVar[bool] = True
     supports_oracle: ClassVar[bool] = True
+    reference_methods: ClassVar[tuple[str, ...]] = CONTROL_REFERENCES
 
     @classmethod
     def of(cls, cell: Cell) -> ControlExperiment:
-        return cls(control_suite(cell.suite, cell.n_spurious, dict(cell.suite_options)))
+        options = dict(cell.suite_options)
+        if cell.method in CONTROL_REFERENCES:
+            options["columns"] = COLUMN_REFERENCES[cell.method]
+        return cls(control_suite(cell.suite, cell.n_spurious, options))
 
     def to_json(self) -> dict[str, Any]:
         return self.suite.to_json()
