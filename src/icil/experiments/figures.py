@@ -17,7 +17,9 @@ held-out scores) against updates, a line per method, mean ± standard error over
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
 from io import BytesIO
 from pathlib import Path
 
@@ -29,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from icil.errors import IcilError
+from icil.experiments import statistics
 from icil.experiments.curves import cumulative_steps, read_curves
 from icil.experiments.results_table import read_results
 from icil.experiments.selection import LABELS
@@ -55,7 +58,10 @@ DISPLAY = {
     "clinician": "Clinicians (ceiling)",
     "covariates-only": "Covariates only (reference)",
     "spurious-only": "Spurious only (reference)",
+    "causal-only": "Causal only (reference)",
 }
+REFERENCES = frozenset({"causal-only", "spurious-only", "covariates-only", "clinician"})
+"""Reference rows (a column subset, the clinicians): tabled and drawn, never a baseline to beat."""
 
 
 def _name(method: str) -> str:
@@ -153,6 +159,12 @@ def draw(
             rows = part[part["selection"] == selection]
             sections.append(_draw_one(_kind(experiment), suite, rows, path, SELECTION_TITLES[selection]))
             written.append(path)
+            place = partial(_figure_path, root, inside, suffix)
+            section, figures = statistics_section(
+                _kind(experiment), suite, rows, SELECTION_TITLES[selection], place
+            )
+            sections += [section] if section else []
+            written += figures
     failed = frame[frame["status"] == "failed"]
     report = ["# Results", ""]
     if any(_kind(e) != "table2" for e in set(frame["experiment"])):
@@ -347,7 +359,7 @@ def _icil_against_best_baseline(table: pd.DataFrame, rows: pd.DataFrame) -> list
     )
     for n_traj, part in table.groupby("n_traj", sort=True):
         icil = part[part["method"] == "icil"]
-        baselines = part[part["method"] != "icil"]
+        baselines = part[(part["method"] != "icil") & ~part["method"].isin(REFERENCES)]
         if icil.empty or baselines.empty:
             continue
         icil_row = icil.iloc[0]
@@ -444,6 +456,294 @@ def report_directory(directory: Path) -> list[Path]:
         beside = _paper_rows_beside(frame, table, directory)
         written += [*curves, *draw(frame, table.parent, root=directory, beside=beside, curve_figures=curves)]
     return written
+
+
+# --------------------------------------------------------------------------- rliable statistics
+
+TASK_LABELS = {"n_traj": "N", "n_spurious": "k"}
+TASK_AXES = {
+    "n_traj": "trajectories per training environment",
+    "n_spurious": "number of spurious variables k",
+}
+ALL = "all"
+"""The key of the aggregate over every task (every N or k) among a series' intervals."""
+SIDES = {1: "the interval lies above 0.5: {f} better", -1: "the interval lies below 0.5: {f} worse"}
+SIDES_PER_TASK = {1: "better", -1: "worse", 0: "not distinguishable"}
+TaskScores = dict[str, dict[object, np.ndarray]]
+"""Per series (method or ablation), per task (an N or k), the run scores."""
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """What a control-suite figure compares: ``series`` (method or ablation) over ``task`` (N or k),
+    and ``focus``, the series whose probability of improvement over the others is given."""
+
+    series: str = "method"
+    task: str = "n_traj"
+    focus: str = "icil"
+
+    @property
+    def task_label(self) -> str:
+        return TASK_LABELS.get(self.task, self.task)
+
+    def label(self, name: str) -> str:
+        return _name(name) if self.series == "method" else name
+
+
+LAYOUTS = {"ablations": _Layout(series="ablation", focus="full"), "noise": _Layout(task="n_spurious")}
+
+
+def _figure_path(root: Path, inside: Path, suffix: str, stem: str) -> Path:
+    return resolve_inside(root, inside, check_name(f"{stem}{suffix}.png", "figure file"))
+
+
+def statistics_section(
+    kind: str, suite: str, rows: pd.DataFrame, title: str, place: Callable[[str], Path]
+) -> tuple[str, list[Path]]:
+    """The rliable section of a control-suite figure (``kind`` as ``_kind`` names it) and the
+    figures it wrote: per evaluation environment, the IQM of the normalized return with 95%
+    stratified-bootstrap intervals, ICIL's probability of improvement over each other method and,
+    in a test environment, a performance profile and an IQM figure (at ``place(stem)``). Nothing
+    for table 2 or rows without a normalized return."""
+    if kind == "table2" or not pd.to_numeric(rows["normalized_return"], errors="coerce").notna().any():
+        return "", []
+    layout = LAYOUTS.get(kind, _Layout())
+    number = FIGURE_NAMES.get(kind, kind).replace("figure", "Figure ")
+    lines = [
+        f"## {number}: {suite}{title}, IQM and probability of improvement",
+        "",
+        _statistics_intro(layout),
+        "",
+    ]
+    written = []
+    for env in _env_order(rows["env"]):
+        scores = _task_scores(rows[rows["env"] == env], layout)
+        if scores:
+            env_lines, figures = _env_statistics(env, scores, layout, (suite, title), place)
+            lines += env_lines
+            written += figures
+    return "\n".join(lines), written
+
+
+def _statistics_intro(layout: _Layout) -> str:
+    t = layout.task_label
+    return (
+        "Following rliable (Agarwal et al., NeurIPS 2021). IQM: the interquartile mean of the normalized "
+        "return, the mean of the middle 50% of runs (scipy's trim_mean: a quarter of the runs, rounded down, "
+        f"cut from each end). [lo, hi]: the 95% percentile interval of a stratified bootstrap "
+        f"({statistics.REPS} resamples, seed {statistics.SEED}), runs drawn with replacement within each {t}. "
+        f"Column 'all {t}': the runs of every {t} together, each {t} a task (stratum); the other columns: "
+        f"the runs at that {t}."
+    )
+
+
+def _env_order(envs: pd.Series) -> list[str]:
+    """The test environment first, then the other test laws, then the training environments."""
+    return sorted(set(envs), key=lambda e: (0 if e == "test" else 1 if e.startswith("test") else 2, e))
+
+
+def _task_scores(rows: pd.DataFrame, layout: _Layout) -> TaskScores:
+    """The ok rows' normalized returns per series and task, in run order (a resample draws by
+    position: the table's row order does not change an interval)."""
+    ok = rows[(rows["status"] == "ok") & pd.to_numeric(rows["normalized_return"], errors="coerce").notna()]
+    order = (
+        _method_order(ok["method"]) if layout.series == "method" else list(dict.fromkeys(ok[layout.series]))
+    )
+    ok = ok.sort_values("run", kind="stable")
+    scores: TaskScores = {}
+    for name in order:
+        part = ok[ok[layout.series] == name]
+        groups = part.groupby(layout.task, sort=True)["normalized_return"]
+        scores[name] = {task: values.to_numpy(dtype=float) for task, values in groups}
+    return scores
+
+
+def _env_statistics(
+    env: str, scores: TaskScores, layout: _Layout, named: tuple[str, str], place: Callable[[str], Path]
+) -> tuple[list[str], list[Path]]:
+    """One environment's IQM table and comparisons; in a test environment, its two figures.
+    ``named``: the suite and the selection's title."""
+    tasks = sorted({task for by_task in scores.values() for task in by_task})
+    intervals = {name: _iqm_intervals(by_task) for name, by_task in scores.items()}
+    lines = [
+        f"### {env}",
+        "",
+        f"IQM [95% interval] of the normalized return in {env}:",
+        "",
+        *_interval_table(intervals, tasks, layout, digits=3),
+        "",
+        *_improvement_lines(scores, tasks, layout, intervals),
+    ]
+    if not env.startswith("test"):
+        return lines, []
+    suite, title = named
+    caption = f"{suite}{title}"
+    figures = [
+        _draw_profile(
+            scores, layout, f"Performance profile, {caption}, {env}", place(f"profile_{suite}_{env}")
+        ),
+        _draw_iqm(intervals, tasks, layout, f"IQM, {caption}, {env}", place(f"iqm_{suite}_{env}")),
+    ]
+    lines += [
+        f"Performance profile (the fraction of runs with a normalized return above τ, every {layout.task_label} "
+        "a task, 95% bootstrap bands) and IQM against "
+        f"{layout.task_label}: " + ", ".join(f"[{_md(path.name)}]({path.name})" for path in figures) + ".",
+        "",
+    ]
+    return lines, figures
+
+
+def _iqm_intervals(by_task: dict[object, np.ndarray]) -> dict[object, statistics.Interval]:
+    """The IQM interval at each task (the runs the sample) and over every task (``ALL``)."""
+    intervals = {task: statistics.interval_estimate([runs]) for task, runs in by_task.items()}
+    return {**intervals, ALL: statistics.interval_estimate(list(by_task.values()))}
+
+
+def _interval_cell(interval: statistics.Interval, digits: int) -> str:
+    return f"{interval.point:.{digits}f} [{interval.low:.{digits}f}, {interval.high:.{digits}f}]"
+
+
+def _interval_table(
+    intervals: dict[str, dict[object, statistics.Interval]], tasks: list, layout: _Layout, digits: int
+) -> list[str]:
+    head = [layout.series, *tasks, f"all {layout.task_label}"]
+    lines = ["| " + " | ".join(_md(h) for h in head) + " |", "|" + "---|" * len(head)]
+    for name, by_task in intervals.items():
+        cells = [_interval_cell(by_task[key], digits) if key in by_task else "" for key in [*tasks, ALL]]
+        lines.append("| " + " | ".join([_md(layout.label(name)), *cells]) + " |")
+    return lines
+
+
+def _improvement(
+    x: dict[object, np.ndarray], y: dict[object, np.ndarray], tasks: list
+) -> dict[object, statistics.Interval]:
+    """P(X > Y) at each task both have runs in, and over all of those (``ALL``)."""
+    shared = [task for task in tasks if task in x and task in y]
+    if not shared:
+        return {}
+    at_task = {task: statistics.improvement_interval([x[task]], [y[task]]) for task in shared}
+    overall = statistics.improvement_interval([x[t] for t in shared], [y[t] for t in shared])
+    return {**at_task, ALL: overall}
+
+
+def _improvement_lines(
+    scores: TaskScores, tasks: list, layout: _Layout, intervals: dict[str, dict[object, statistics.Interval]]
+) -> list[str]:
+    """The focus's probability of improvement over each other series (reference rows left out),
+    its table and a sentence per comparison; nothing where the focus or the others are missing."""
+    focus, t = layout.focus, layout.task_label
+    if focus not in scores:
+        return []
+    others = [name for name in scores if name != focus and name not in REFERENCES]
+    poi = {name: _improvement(scores[focus], scores[name], tasks) for name in others}
+    poi = {name: by_task for name, by_task in poi.items() if by_task}
+    if not poi:
+        return []
+    f = layout.label(focus)
+    best = max(poi, key=lambda name: intervals[name][ALL].point)
+    intro = (
+        f"Probability of improvement P({f} > {layout.series}) [95% interval]: the chance that a run of {f} "
+        f"scores above a run of the {layout.series} at the same {t} (ties count half), averaged over {t} in "
+        f"'all {t}'; the runs of each resampled independently within each {t}. "
+        f"Best {'baseline' if layout.series == 'method' else layout.series} by IQM over all {t}: "
+        f"{layout.label(best)}."
+    )
+    lines = [intro, "", *_interval_table(poi, tasks, layout, digits=2), ""]
+    return [*lines, *[_verdict(layout, name, by_task) for name, by_task in poi.items()], ""]
+
+
+def _verdict(layout: _Layout, other: str, poi: dict[object, statistics.Interval]) -> str:
+    """Whether the intervals support a difference: over every task, and at which tasks."""
+    f, o, t = layout.label(layout.focus), layout.label(other), layout.task_label
+    overall = poi[ALL]
+    side = SIDES.get(overall.side_of(0.5), "the interval holds 0.5: not distinguishable").format(f=f)
+    per_task: dict[str, list[str]] = {}
+    for task, interval in poi.items():
+        if task != ALL:
+            per_task.setdefault(SIDES_PER_TASK[interval.side_of(0.5)], []).append(str(task))
+    at = "; ".join(
+        f"{word} at {t} = {', '.join(per_task[word])}" for word in SIDES_PER_TASK.values() if word in per_task
+    )
+    return f"- {f} vs {o}: P({f} > {o}) = {_interval_cell(overall, 2)} over all {t}, {side}; per {t}: {at}."
+
+
+def _draw_profile(scores: TaskScores, layout: _Layout, heading: str, path: Path) -> Path:
+    """Each series' performance profile over every task, with its bootstrap band."""
+    runs = {name: list(by_task.values()) for name, by_task in scores.items()}
+    taus = statistics.profile_taus(list(runs.values()))
+    figure, axis = plt.subplots(figsize=(6.4, 3.8))
+    for index, (name, tasks) in enumerate(runs.items()):
+        profile = statistics.performance_profile(tasks, taus)
+        (line,) = axis.plot(taus, profile.fraction, label=layout.label(name), **_style(name, index))
+        axis.fill_between(taus, profile.low, profile.high, color=line.get_color(), alpha=0.12, linewidth=0)
+    axis.set_xlabel("normalized return τ")
+    axis.set_ylabel("fraction of runs with score > τ")
+    axis.set_ylim(-0.02, 1.02)
+    axis.set_title(heading, fontsize=9)
+    axis.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    _save(figure, path)
+    return path
+
+
+def _draw_iqm(
+    intervals: dict[str, dict[object, statistics.Interval]],
+    tasks: list,
+    layout: _Layout,
+    heading: str,
+    path: Path,
+) -> Path:
+    """Each series' IQM with its 95% interval: over every task (left), and at each task (right)."""
+    figure, (overall, by_task) = plt.subplots(
+        1, 2, figsize=(9.6, 3.8), gridspec_kw={"width_ratios": [1, 2]}, sharey=True
+    )
+    _iqm_overall(overall, intervals, layout)
+    _iqm_by_task(by_task, intervals, tasks, layout)
+    overall.set_ylabel("IQM of normalized return")
+    overall.set_title(f"all {layout.task_label}", fontsize=9)
+    by_task.set_title(f"{heading}, at each {layout.task_label}", fontsize=9)
+    by_task.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    _save(figure, path)
+    return path
+
+
+def _error(intervals: Sequence[statistics.Interval]) -> np.ndarray:
+    """Matplotlib's (2, n) error bars of ``intervals`` (clipped at 0: a percentile interval need not
+    hold its point estimate)."""
+    point = np.array([interval.point for interval in intervals])
+    low = np.array([interval.low for interval in intervals])
+    high = np.array([interval.high for interval in intervals])
+    return np.clip([point - low, high - point], 0, None)
+
+
+def _iqm_overall(axis, intervals: dict[str, dict[object, statistics.Interval]], layout: _Layout) -> None:
+    for index, (name, by_task) in enumerate(intervals.items()):
+        style = {key: value for key, value in _style(name, index).items() if key != "linestyle"}
+        axis.errorbar(
+            [index], [by_task[ALL].point], yerr=_error([by_task[ALL]]), marker="o", capsize=3, **style
+        )
+    axis.set_xticks(
+        range(len(intervals)), [layout.label(name) for name in intervals], rotation=60, fontsize=7
+    )
+
+
+def _iqm_by_task(
+    axis, intervals: dict[str, dict[object, statistics.Interval]], tasks: list, layout: _Layout
+) -> None:
+    """IQM against N (or k), the series dodged sideways so that their bars do not hide each other."""
+    step = float(np.min(np.diff(tasks))) if len(tasks) > 1 else 1.0
+    width = 0.6 * step / max(len(intervals), 1)
+    for index, (name, by_task) in enumerate(intervals.items()):
+        keys = [task for task in tasks if task in by_task]
+        shift = (index - (len(intervals) - 1) / 2) * width
+        x = np.array(keys, dtype=float) + shift
+        point = [by_task[key].point for key in keys]
+        error = _error([by_task[key] for key in keys])
+        style = _style(name, index)
+        axis.errorbar(
+            x, point, yerr=error, marker="o", markersize=3, capsize=2, label=layout.label(name), **style
+        )
+    axis.set_xticks(tasks)
+    axis.set_xlabel(TASK_AXES.get(layout.task, layout.task))
 
 
 # --------------------------------------------------------------------------- learning curves
