@@ -66,6 +66,7 @@ class TestLaw:
     kind: str
     values: tuple[float, ...]
     id_value: float | None = None
+    __test__ = False  # a law, not a pytest test class
 
     def __post_init__(self) -> None:
         check_name(self.name, "test law name")
