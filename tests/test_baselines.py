@@ -30,6 +30,7 @@ from icil.policy import Policy, from_fit
 from icil.suites import get_suite
 
 BASELINES = ["bc", "bc-irm", "rcal", "rcal-irm", "edm", "edm-irm", "valuedice", "valuedice-irm"]
+INVARIANCE_BASELINES = ["bc-vrex", "bc-groupdro", "bc-coral"]  # tests/test_invariance_baselines.py
 
 
 def separable_data(n: int = 512, obs_dim: int = 8, seed: int = 0) -> Transitions:
@@ -160,7 +161,8 @@ def test_bc_irm_loss_is_the_irm_v1_objective_worked_by_hand(step):
     bc_irm = build_method("bc-irm", DataSpec.of(data))
     params = bc_irm.init(jax.random.PRNGKey(0)).params
     batch = balanced_batch(data)
-    loss, metrics = bc_irm.loss(params, batch, jnp.int32(step))
+    loss, (metrics, carry) = bc_irm.loss(params, batch, jnp.int32(step))
+    assert carry is None
     logits = np.asarray(bc_irm.logits(params, batch.obs), np.float64)
     actions, env_ids = np.asarray(batch.actions), np.asarray(batch.env_ids)
     p = np.exp(logits - logits.max(-1, keepdims=True))
@@ -177,7 +179,7 @@ def test_bc_irm_loss_is_the_irm_v1_objective_worked_by_hand(step):
     assert float(metrics["irm_penalty"]) == pytest.approx(penalty, rel=1e-4)
     # BC itself minimises the pooled CE through the same hook
     bc = build_method("bc", DataSpec.of(data))
-    pooled, pooled_metrics = bc.loss(params, batch, jnp.int32(step))
+    pooled, (pooled_metrics, _) = bc.loss(params, batch, jnp.int32(step))
     assert float(pooled) == pytest.approx(ce_rows.mean(), rel=1e-5)
     assert set(pooled_metrics) == {"accuracy"}
 
@@ -476,14 +478,15 @@ TRAIN_OVERRIDES: dict[str, dict] = {
 
 
 def test_registry_lists_the_baselines():
-    for name in BASELINES:
+    for name in BASELINES + INVARIANCE_BASELINES:
         assert name in METHODS
         cls = get_method(name)
         assert cls.name == name
         config = cls.Config()
         assert cls.Config.from_dict(config.to_dict()) == config
         method = cls(config, DataSpec(8, 2, ("a", "b")))
-        assert all(p.balanced_envs == name.endswith("-irm") for p in method.phases())
+        per_env = name.endswith("-irm") or name in INVARIANCE_BASELINES
+        assert all(p.balanced_envs == per_env for p in method.phases())
     assert get_method("rcal").Config().rcal_lambda == 0.01
     assert get_method("rcal-irm").Config().irm_penalty == "ce"
     assert get_method("edm-irm").Config().irm_penalty == "ce"
@@ -492,7 +495,7 @@ def test_registry_lists_the_baselines():
     assert get_method("bc-irm").Config().irm_anneal_steps == 100
 
 
-TRAIN_CASES = {name: (name, TRAIN_OVERRIDES.get(name, {})) for name in BASELINES} | {
+TRAIN_CASES = {name: (name, TRAIN_OVERRIDES.get(name, {})) for name in BASELINES + INVARIANCE_BASELINES} | {
     "bc-irm-split": ("bc-irm", {"irm_estimator": "split"}),
     "rcal-irm-risk-semi": ("rcal-irm", {"irm_penalty": "risk", "rcal_semi_gradient": True}),
 }

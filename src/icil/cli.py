@@ -34,7 +34,9 @@ err_console = Console(stderr=True)
 
 # The registries, spelled out for the help texts: importing them loads JAX (seconds) just to print
 # --help. tests/test_packaging.py checks that they name exactly what the registries hold.
-METHOD_NAMES = "bc, bc-irm, rcal, rcal-irm, edm, edm-irm, valuedice, valuedice-irm, icil"
+METHOD_NAMES = (
+    "bc, bc-irm, rcal, rcal-irm, edm, edm-irm, valuedice, valuedice-irm, bc-vrex, bc-groupdro, bc-coral, icil"
+)
 """``icil.algorithms.METHODS``."""
 CONTROL_SUITES = "cartpole, acrobot or lunarlander"
 ATARI_EXPERTS = ("beamrider",)

@@ -16,6 +16,9 @@ METHODS: dict[str, str] = {
     "edm-irm": "icil.algorithms.edm:EDMIRM",
     "valuedice": "icil.algorithms.valuedice:ValueDICE",
     "valuedice-irm": "icil.algorithms.valuedice:ValueDICEIRM",
+    "bc-vrex": "icil.algorithms.vrex:BCVREx",
+    "bc-groupdro": "icil.algorithms.groupdro:BCGroupDRO",
+    "bc-coral": "icil.algorithms.coral:BCCORAL",
     "icil": "icil.algorithms.icil:ICIL",
 }
 

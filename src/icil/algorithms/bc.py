@@ -14,6 +14,7 @@ objective with R_e(w) = CE_e(w f_theta(x), a) on per-environment batches:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import optax
@@ -44,15 +45,19 @@ class BC(SingleLossPolicy):
     Config = BCConfig
     runs_on_frames = True
 
-    def loss(self, params: Params, batch: Batch, step: jax.Array) -> tuple[jax.Array, Metrics]:
-        """L_BC, or (BC-IRM) its IRM-v1 objective over ``bc_env_risks``."""
+    def loss(
+        self, params: Params, batch: Batch, step: jax.Array, carry: Any = None
+    ) -> tuple[jax.Array, tuple[Metrics, Any]]:
+        """L_BC, or (BC-IRM, -VREx, -GroupDRO, -CORAL) its invariance objective over ``bc_env_risks``."""
         logits = self.policy_network.apply(params, batch.obs)
         risk = ImitationRisk(
             lambda: (cross_entropy_loss(logits, batch.actions), {}, None),
             lambda masks, w: (bc_env_risks(logits, batch.actions, masks, w), None),
+            features=lambda: self.features(params, batch.obs),
         )
-        imitation = self.imitation_loss(risk, batch.env_ids, step)
-        return imitation.loss, {**imitation.metrics, "accuracy": (logits.argmax(-1) == batch.actions).mean()}
+        imitation = self.imitation_loss(risk, batch.env_ids, step, carry)
+        metrics = {**imitation.metrics, "accuracy": (logits.argmax(-1) == batch.actions).mean()}
+        return imitation.loss, (metrics, imitation.carry)
 
 
 @dataclass(frozen=True)

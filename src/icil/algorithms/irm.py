@@ -30,10 +30,16 @@ of the environment's rows).
 ``IRM`` is the one place this objective is put together: mixed in before a ``NetworkPolicy``
 method (``class BCIRM(IRM, BC)``), it overrides that method's ``imitation_loss`` hook and balances
 its batches across environments; each method only says what its risk R_e(w f) is.
+
+The pieces every per-environment objective shares live here too: ``BalancedEnvs`` (the batches
+balanced across environments), the per-environment means that skip absent environments, and
+``EnvRiskObjective``, the hook for the objectives over R_e(1) alone (V-REx, GroupDRO, CORAL:
+``icil.algorithms.vrex``, ``groupdro``, ``coral``), each of which says only its ``env_objective``.
 """
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -43,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from icil.algorithms.base import MethodConfig, Phase
+from icil.algorithms.base import MethodConfig, Metrics, Phase
 from icil.algorithms.train_state import ImitationLoss, ImitationRisk, NetworkPolicy
 from icil.errors import IcilError
 
@@ -219,7 +225,15 @@ def irm_loss(
     }
 
 
-class IRM(NetworkPolicy):
+class BalancedEnvs(NetworkPolicy):
+    """Mixed in before a ``NetworkPolicy`` method: its batches are sampled ``batch_size // E`` per
+    training environment, as every per-environment objective here trains on."""
+
+    def phases(self) -> Sequence[Phase]:
+        return [dataclasses.replace(phase, balanced_envs=True) for phase in super().phases()]
+
+
+class IRM(BalancedEnvs):
     """The IRM-v1 variant of the ``NetworkPolicy`` method it is mixed in before.
 
     Batches are sampled ``batch_size // E`` per training environment, and ``imitation_loss``
@@ -230,10 +244,9 @@ class IRM(NetworkPolicy):
 
     config: IRMConfig
 
-    def phases(self) -> Sequence[Phase]:
-        return [dataclasses.replace(phase, balanced_envs=True) for phase in super().phases()]
-
-    def imitation_loss(self, risk: ImitationRisk, env_ids: jax.Array, step: jax.Array) -> ImitationLoss:
+    def imitation_loss(
+        self, risk: ImitationRisk, env_ids: jax.Array, step: jax.Array, carry: Any = None
+    ) -> ImitationLoss:
         """L = [ 1/E sum_e R_e(1) + regulariser + lambda_t 1/E sum_e P_e ] / max(lambda_t, 1),
         P_e = (d/dw CE_e or R_e |_{w=1})^2 (or the split product), over the environments present."""
         groups = risk_groups(env_ids, self.spec.n_envs, self.config.irm_estimator)
@@ -243,4 +256,37 @@ class IRM(NetworkPolicy):
         extra = 0.0 if risk.regularizer is None else risk.regularizer
         loss, metrics = irm_loss(risks, penalties(dw, groups), groups.env, step, self.config, extra)
         ce = mean_over_envs(env_part(scaled.value.ce, groups), groups.env)
-        return ImitationLoss(loss, mean_over_envs(risks, groups.env), {**metrics, "ce": ce}, aux)
+        return ImitationLoss(loss, mean_over_envs(risks, groups.env), {**metrics, "ce": ce}, aux, carry)
+
+
+# --------------------------------------------------------------------------- objectives over R_e(1)
+
+
+class EnvRiskObjective(BalancedEnvs):
+    """An objective over the per-environment risks at the unscaled head, R_e = R_e(1), without IRM's
+    derivative in w (V-REx, GroupDRO, CORAL), mixed in before a ``NetworkPolicy`` method.
+
+    ``imitation_loss`` gives the batch's R_e to ``env_objective``, which each objective overrides,
+    and adds the method's regulariser unscaled (none of them rescales its loss); the risk it reports
+    (and the ``risk`` and ``ce`` metrics) is 1/|E_present| sum_e R_e (CE_e).
+    """
+
+    def imitation_loss(
+        self, risk: ImitationRisk, env_ids: jax.Array, step: jax.Array, carry: Any = None
+    ) -> ImitationLoss:
+        """L = ``env_objective``(R_e) + regulariser, over the environments present in the batch."""
+        masks = env_masks(env_ids, self.spec.n_envs)
+        value, aux = risk.per_env(masks, jnp.ones((), jnp.float32))
+        loss, metrics, carry = self.env_objective(value.risk, masks, risk, step, carry)
+        if risk.regularizer is not None:
+            loss = loss + risk.regularizer
+        mean_risk = mean_over_envs(value.risk, masks)
+        ce = mean_over_envs(value.ce, masks)
+        return ImitationLoss(loss, mean_risk, {"risk": mean_risk, "ce": ce, **metrics}, aux, carry)
+
+    @abc.abstractmethod
+    def env_objective(
+        self, risks: jax.Array, masks: jax.Array, risk: ImitationRisk, step: jax.Array, carry: Any
+    ) -> tuple[jax.Array, Metrics, Any]:
+        """The loss, its metrics and the next carry from R_e ``(E,)`` (0 where absent) and the row
+        masks ``(E, B)``; ``risk`` gives what else the method computed (its ``features``)."""

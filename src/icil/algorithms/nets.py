@@ -25,11 +25,18 @@ class MLP(nn.Module):
     use_output_bias: bool = True
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, features_only: bool = False) -> jax.Array:
+        """The output layer's values, or (``features_only``) its input: the last hidden layer."""
         act = ACTIVATIONS[self.activation]
         for size in self.hidden_sizes:
             x = act(nn.Dense(size)(x))
+        if features_only:
+            return x
         return nn.Dense(self.out_size, use_bias=self.use_output_bias)(x)
+
+    def features(self, x: jax.Array) -> jax.Array:
+        """The penultimate features ``(n, hidden_sizes[-1])``, the activations the output layer reads."""
+        return self(x, features_only=True)
 
 
 class FrameCNN(nn.Module):
@@ -44,8 +51,11 @@ class FrameCNN(nn.Module):
     use_output_bias: bool = True
 
     @nn.compact
-    def __call__(self, frames: jax.Array, extra: jax.Array | None = None) -> jax.Array:
-        """``extra`` ``(n, k)`` (ValueDICE's action) joins the convolutions' features before the dense layer."""
+    def __call__(
+        self, frames: jax.Array, extra: jax.Array | None = None, features_only: bool = False
+    ) -> jax.Array:
+        """``extra`` ``(n, k)`` (ValueDICE's action) joins the convolutions' features before the dense layer;
+        ``features_only`` stops at the dense layer's activations, the output layer's input."""
         x = frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames
         x = jnp.transpose(x, (0, 2, 3, 1))
         for filters, kernel, stride in zip(self.filters, (8, 4, 3), (4, 2, 1), strict=True):
@@ -54,7 +64,13 @@ class FrameCNN(nn.Module):
         if extra is not None:
             x = jnp.concatenate([x, extra], axis=-1)
         x = nn.relu(nn.Dense(self.hidden)(x))
+        if features_only:
+            return x
         return nn.Dense(self.out_size, use_bias=self.use_output_bias)(x)
+
+    def features(self, frames: jax.Array) -> jax.Array:
+        """The penultimate features ``(n, hidden)``, the activations the output layer reads."""
+        return self(frames, features_only=True)
 
 
 class PatchTransposedConv(nn.Module):

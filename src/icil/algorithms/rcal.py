@@ -23,6 +23,7 @@ reward term added unscaled outside the penalty. Both add the same environment-me
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -116,7 +117,9 @@ class RCAL(SingleLossPolicy):
         both = self.policy_network.apply(params, jnp.concatenate([batch.obs, batch.next_obs]))
         return both[: len(batch.obs)], both[len(batch.obs) :]
 
-    def loss(self, params: Params, batch: Batch, step: jax.Array) -> tuple[jax.Array, Metrics]:
+    def loss(
+        self, params: Params, batch: Batch, step: jax.Array, carry: Any = None
+    ) -> tuple[jax.Array, tuple[Metrics, Any]]:
         """L_RCAL, or (RCAL-IRM) its IRM-v1 objective over ``rcal_env_risks``."""
         q, q_next = self.q_values(params, batch)
         actions, terminated = batch.actions, batch.terminated
@@ -124,8 +127,9 @@ class RCAL(SingleLossPolicy):
             lambda: (*rcal_loss(q, q_next, actions, terminated, self.config), None),
             lambda masks, w: (rcal_env_risks(q, q_next, actions, terminated, masks, self.config, w), None),
         )
-        imitation = self.imitation_loss(risk, batch.env_ids, step)
-        return imitation.loss, {**imitation.metrics, "accuracy": (q.argmax(-1) == actions).mean()}
+        imitation = self.imitation_loss(risk, batch.env_ids, step, carry)
+        metrics = {**imitation.metrics, "accuracy": (q.argmax(-1) == actions).mean()}
+        return imitation.loss, (metrics, imitation.carry)
 
 
 @dataclass(frozen=True)

@@ -7,10 +7,19 @@ optimiser's update, the new parameters.
 
 ``NetworkPolicy`` is the base of the methods that act by the logits of one network on the raw
 observations (BC, RCAL, EDM, ValueDICE's actor). Each computes its imitation risk through one hook,
-``imitation_loss``: given the pooled risk and the per-environment risks as functions of a dummy
-scale w on the network's output head, the base method minimises the pooled risk, and the IRM-v1
-variants (``icil.algorithms.irm.IRM``) override this one method to minimise the IRM-v1 objective.
-``SingleLossPolicy`` adds the update of BC and RCAL: one ``optimizer_step`` on one loss.
+``imitation_loss(risk, env_ids, step, carry)``: given the pooled risk, the per-environment risks as
+functions of a dummy scale w on the network's output head and (lazily) the network's penultimate
+features, the base method minimises the pooled risk, and each invariance variant overrides this one
+method to minimise its objective: IRM-v1 (``icil.algorithms.irm.IRM``), and V-REx, GroupDRO and
+CORAL (``icil.algorithms.vrex``, ``groupdro``, ``coral``) through ``irm.EnvRiskObjective``, which
+hands them the per-environment risks at w = 1. An objective with state of its own from one update
+to the next (GroupDRO's environment weights) says what it starts from in ``initial_carry``; it rides
+in ``TrainState.carry`` (as Flax's examples add ``batch_stats`` to theirs), goes into the hook as
+``carry`` and comes out in ``ImitationLoss.carry``. Stateless objectives carry None, which adds no
+array to the state and leaves their programs as they were.
+
+``SingleLossPolicy`` adds the update of BC and RCAL: one ``optimizer_step`` on one loss, which
+threads the carry; EDM and ValueDICE call the hook without one (a carried objective refuses them).
 """
 
 from __future__ import annotations
@@ -28,19 +37,24 @@ from icil.algorithms.nets import observation_network
 
 
 class TrainState(NamedTuple):
-    """Parameters and their optimiser state (one network's, or one group of networks')."""
+    """Parameters and their optimiser state (one network's, or one group of networks').
+
+    ``carry`` is what the loss carries from one update to the next besides the parameters
+    (``NetworkPolicy.initial_carry``: GroupDRO's environment weights); None, no array, for most.
+    """
 
     params: Params
     opt_state: optax.OptState
+    carry: Any = None
 
     @classmethod
-    def create(cls, optimizer: optax.GradientTransformation, params: Params) -> TrainState:
-        return cls(params, optimizer.init(params))
+    def create(cls, optimizer: optax.GradientTransformation, params: Params, carry: Any = None) -> TrainState:
+        return cls(params, optimizer.init(params), carry)
 
     def apply_gradients(self, optimizer: optax.GradientTransformation, grads: Params) -> TrainState:
-        """One optimiser update of the parameters along ``grads``."""
+        """One optimiser update of the parameters along ``grads`` (the carry is kept)."""
         updates, opt_state = optimizer.update(grads, self.opt_state, self.params)
-        return TrainState(optax.apply_updates(self.params, updates), opt_state)
+        return TrainState(optax.apply_updates(self.params, updates), opt_state, self.carry)
 
 
 def optimizer_step(
@@ -71,25 +85,32 @@ PooledRiskFn = Callable[[], tuple[jax.Array, Metrics, Any]]
 EnvRiskFn = Callable[[jax.Array, jax.Array], tuple[ScaledRisk, Any]]
 """``(masks (G, B), w) -> (ScaledRisk, aux)``: the risks on each group of rows at scale w."""
 
+FeatureFn = Callable[[], jax.Array]
+"""``() -> (B, H)``: the policy network's penultimate features on the batch's rows (CORAL's)."""
+
 
 class ImitationRisk(NamedTuple):
     """A method's imitation risk in its two forms, pooled and per environment, for ``imitation_loss``.
 
     ``regularizer`` is added to the risk (inside IRM-v1's rescaling, as the official code does).
+    ``features`` gives the representation the risk is computed from (None where the method has no
+    single one); it is called only by the objectives that read it, so the others compile as before.
     """
 
     pooled: PooledRiskFn
     per_env: EnvRiskFn
     regularizer: jax.Array | None = None
+    features: FeatureFn | None = None
 
 
 class ImitationLoss(NamedTuple):
     """What ``imitation_loss`` gives: the loss to minimise and the risk it was made from."""
 
-    loss: jax.Array  # risk (+ regulariser), or the IRM-v1 objective
+    loss: jax.Array  # risk (+ regulariser), or the invariance objective
     risk: jax.Array  # the risk alone: pooled, or the mean over the batch's environments
     metrics: Metrics
     aux: Any
+    carry: Any = None  # the objective's state for the next update (``TrainState.carry``)
 
 
 class NetworkPolicy(Method):
@@ -111,9 +132,14 @@ class NetworkPolicy(Method):
         return optax.adam(self.config.learning_rate)
 
     def init_policy(self, key: jax.Array) -> TrainState:
-        """Fresh policy parameters and their optimiser state."""
+        """Fresh policy parameters, their optimiser state and the objective's ``initial_carry``."""
         params = self.policy_network.init(key, self.spec.example_input())
-        return TrainState.create(self.optimizer, params)
+        return TrainState.create(self.optimizer, params, self.initial_carry())
+
+    def initial_carry(self) -> Any:
+        """The imitation objective's own state before the first update (``TrainState.carry``): None,
+        for an objective without one (GroupDRO overrides it with its environment weights)."""
+        return None
 
     def init(self, key: jax.Array) -> Any:
         return self.init_policy(key)
@@ -125,14 +151,17 @@ class NetworkPolicy(Method):
     def update(self, state: Any, batch: Batch, key: jax.Array, step: jax.Array) -> tuple[Any, Metrics]:
         """One update of the policy phase."""
 
-    def imitation_loss(self, risk: ImitationRisk, env_ids: jax.Array, step: jax.Array) -> ImitationLoss:
+    def imitation_loss(
+        self, risk: ImitationRisk, env_ids: jax.Array, step: jax.Array, carry: Any = None
+    ) -> ImitationLoss:
         """The loss the method minimises for imitation: here the pooled risk (+ regulariser).
 
-        The IRM variants override this one method and use ``risk.per_env`` instead.
+        The invariance variants override this one method and use ``risk.per_env`` instead;
+        ``carry`` is the objective's state (``TrainState.carry``), given back unchanged here.
         """
         pooled, metrics, aux = risk.pooled()
         loss = pooled if risk.regularizer is None else pooled + risk.regularizer
-        return ImitationLoss(loss, pooled, metrics, aux)
+        return ImitationLoss(loss, pooled, metrics, aux, carry)
 
     def policy_params(self, state: Any) -> Params:
         return state.params
@@ -140,16 +169,25 @@ class NetworkPolicy(Method):
     def logits(self, params: Params, obs: jax.Array) -> jax.Array:
         return self.policy_network.apply(params, obs)
 
+    def features(self, params: Params, obs: jax.Array) -> jax.Array:
+        """The policy network's penultimate features ``(n, H)``: the activations its output layer reads."""
+        return self.policy_network.apply(params, obs, method="features")
+
 
 class SingleLossPolicy(NetworkPolicy):
-    """A ``NetworkPolicy`` whose update is one optimiser step on ``loss(params, batch, step)``."""
+    """A ``NetworkPolicy`` whose update is one optimiser step on ``loss(params, batch, step, carry)``."""
 
     @abc.abstractmethod
-    def loss(self, params: Params, batch: Batch, step: jax.Array) -> tuple[jax.Array, Metrics]:
-        """The loss of one batch and its metrics."""
+    def loss(
+        self, params: Params, batch: Batch, step: jax.Array, carry: Any = None
+    ) -> tuple[jax.Array, tuple[Metrics, Any]]:
+        """The loss of one batch, with its metrics and the objective's next carry
+        (``imitation_loss``'s ``carry`` in, ``ImitationLoss.carry`` out)."""
 
     def update(
         self, state: TrainState, batch: Batch, key: jax.Array, step: jax.Array
     ) -> tuple[TrainState, Metrics]:
-        state, loss, metrics = optimizer_step(self.optimizer, state, self.loss, batch, step)
-        return state, {"loss": loss, **metrics}
+        state, loss, (metrics, carry) = optimizer_step(
+            self.optimizer, state, self.loss, batch, step, state.carry
+        )
+        return state._replace(carry=carry), {"loss": loss, **metrics}
