@@ -286,3 +286,21 @@ def test_the_calibration_runs_one_suite_at_a_time():
 def test_a_law_parses_from_a_frozen_table():
     law = TestLaw.parse((("name", "flip"), ("fixed", (-1.0,))))
     assert law == TestLaw("flip", "fixed", (-1.0,))
+
+
+def test_a_variant_may_set_its_own_k_and_its_folder_says_it(tmp_path):
+    text = tiny_grid_toml("figure3", [1], runs=1, episodes=1, steps=5, eval_envs=["train0"])
+    text += '\n[[variants]]\nname = "paper"\n\n[[variants]]\nname = "all"\nn_spurious = 8\ncopied = [0, 1, 2, 3]\n'
+    path = tmp_path / "grid.toml"
+    path.write_text(text)
+    grid = load_grid("figure3", file=path)
+    grid.check_known()
+    paper, every = grid.cells()
+    assert (paper.n_spurious, paper.table_folder, paper.suite_options) == (3, ("paper-k3",), ())
+    assert (every.n_spurious, every.table_folder) == (8, ("all-k8",))
+    assert dict(every.suite_options) == {"copied": (0, 1, 2, 3)}  # k is the cell's, not a suite option
+    suite = ControlExperiment.of(every).suite
+    assert suite.n_spurious == 8 and suite.obs_dim == 4 + 8 + 1
+    path.write_text(text.replace("n_spurious = 8", "n_spurious = -1"))
+    with pytest.raises(IcilError, match="variant all n_spurious must be at least 0"):
+        load_grid("figure3", file=path)

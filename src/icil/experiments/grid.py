@@ -302,7 +302,12 @@ class Grid:
     def option_sets(self) -> list[dict[str, Any]]:
         """The suite options of each variant (one set, the grid's, without variants)."""
         variants = self.variants or (("", ()),)
-        return [{**dict(self.suite_options), **dict(options)} for _, options in variants]
+        return [{**dict(self.suite_options), **_without_k(options)} for _, options in variants]
+
+    def variant_ks(self, options: Options) -> tuple[int, ...]:
+        """The k values of a variant's cells: its own ``n_spurious``, or the grid's."""
+        own = dict(options).get("n_spurious")
+        return self.n_spurious if own is None else (own,)
 
     def cells(self) -> list[Cell]:
         variants = self.variants or (("", ()),)
@@ -321,10 +326,11 @@ class Grid:
                 self._method_overrides(method),
                 self.selection.for_method(learner_of(method)) if self.selection else None,
                 variant,
-                tuple(sorted({**dict(self.suite_options), **dict(options)}.items())),
+                tuple(sorted({**dict(self.suite_options), **_without_k(options)}.items())),
             )
-            for suite, (variant, options), k, n_traj, method, ablation in itertools.product(
-                self.suites, variants, self.n_spurious, self.n_traj, self.methods, self.ablations
+            for suite, (variant, options) in itertools.product(self.suites, variants)
+            for k, n_traj, method, ablation in itertools.product(
+                self.variant_ks(options), self.n_traj, self.methods, self.ablations
             )
         ]
 
@@ -332,6 +338,11 @@ class Grid:
         """The grid's overrides and ``method``'s own (BC's for a column-subset reference row)."""
         own = dict(dict(self.method_overrides).get(learner_of(method), ()))
         return tuple(sorted({**dict(self.overrides), **own}.items()))
+
+
+def _without_k(options: Options) -> dict[str, Any]:
+    """A variant's suite options without its own k (a grid axis, not an option of the suite)."""
+    return {key: value for key, value in dict(options).items() if key != "n_spurious"}
 
 
 def _suite_env_names(
@@ -428,7 +439,10 @@ def _check_field(name: str, value: Any, where: str) -> None:
             if not isinstance(variant.get("name"), str):
                 raise IcilError(f'{where}: variant {index + 1} needs a name, e.g. name = "shared"')
             check_name(variant["name"], f"{where}: variant {index + 1} name")
-            _check_suite_options(options, f"{where}: variant {variant['name']}")
+            own_k = {k: v for k, v in options.items() if k != "n_spurious"}
+            if "n_spurious" in options:  # a variant may set its own k (its folder says it: <name>-k<k>)
+                _check_whole(f"{where}: variant {variant['name']} n_spurious", options["n_spurious"], 0)
+            _check_suite_options(own_k, f"{where}: variant {variant['name']}")
     elif name == "variant_from":
         if not isinstance(value, str) or not value:
             raise IcilError(
