@@ -268,7 +268,8 @@ class ControlSuite:
         for env in self.train_envs():
             if env.name == name:
                 return env
-        raise IcilError(f"suite {self.name} has no environment '{name}'; choose {', '.join(self.env_names)}")
+        choices = f"{', '.join(self.env_names[:-1])} or {self.env_names[-1]}"
+        raise IcilError(f"suite {self.name} has no environment '{name}'; choose {choices}")
 
     def normalize(self, returns: np.ndarray | float) -> np.ndarray | float:
         """(R - R_random) / (R_expert - R_random)."""
