@@ -78,6 +78,32 @@ def _checked_actions(actions: object, n: int, suite: ControlSuite) -> np.ndarray
     return actions.astype(np.int64)
 
 
+def evaluation_seeds(seed: int, episodes: int = DEFAULT_EPISODES) -> list[int]:
+    """The ``reset`` seeds of run ``seed``'s evaluation episodes, the same in every environment.
+
+    ``evaluate_policy`` (``icil evaluate``) plays episode ``i`` of the run seeded ``seed`` from
+    these seeds: Acrobot's and LunarLander's episode ``i`` starts where
+    ``gymnasium.make("icil/Acrobot-spurious-v0", env="test", run_seed=seed).reset(seed=seeds[i])``
+    does. CartPole's episodes run in gymnasium's vectorized CartPole, which draws every start from
+    one generator seeded ``seeds[0]``: there only a one-episode evaluation starts where
+    ``reset(seed=seeds[0])`` does. The observation noise is icil's own stream in an evaluation and
+    the environment's per reset, so returns agree exactly where the policy's actions do not turn on
+    that noise (always with the suite option ``noise_std=0``).
+    """
+    if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
+        raise IcilError(f"seed must be a non-negative integer, got {seed!r}")
+    if episodes < 1:
+        raise IcilError(f"episodes must be at least 1, got {episodes}")
+    first = _evaluation_streams(int(seed))[0]
+    return [first + i for i in range(episodes)]
+
+
+def _evaluation_streams(seed: int) -> tuple[int, int]:
+    """The first episode's reset seed and the observation-noise seed of run ``seed``'s evaluation."""
+    episode_seed, noise_seed = np.random.SeedSequence([seed, EVAL_SEED_OFFSET]).generate_state(2)
+    return int(episode_seed % EVAL_SEED_OFFSET), int(noise_seed)
+
+
 def _evaluate(
     act: GroupActFn,
     seeds: Sequence[int],
@@ -94,10 +120,10 @@ def _evaluate(
         features = [suite.env(env_name, seed) for seed in seeds]
         groups = []
         for seed, run_features in zip(seeds, features, strict=True):
-            episode_seed, noise_seed = np.random.SeedSequence([seed, EVAL_SEED_OFFSET]).generate_state(2)
+            first_episode, noise_seed = _evaluation_streams(seed)
             rng = np.random.default_rng(noise_seed)
             observe = lambda states, f=run_features, rng=rng: f.observe(states, rng)  # noqa: E731
-            groups.append(EpisodeGroup(int(episode_seed % EVAL_SEED_OFFSET), observe))
+            groups.append(EpisodeGroup(first_episode, observe))
         # every run's episodes advance together: one policy call per step for all runs
         results = run_episode_groups(suite.gym_id, act, episodes, groups, reference_act=expert.act)
         for run, (seed, result) in enumerate(zip(seeds, results, strict=True)):
