@@ -14,7 +14,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from icil.errors import IcilError
+from icil.errors import MAX_RUNS, IcilError, crash_log_path, traceback_text, user_message, write_log
 
 if TYPE_CHECKING:
     from icil.algorithms.base import Method
@@ -83,6 +83,14 @@ def check_at_least(value: int | None, flag: str, minimum: int = 1) -> None:
         raise IcilError(f"{flag} must be at least {minimum}, got {value}")
 
 
+def check_runs(count: int, flag: str) -> int:
+    """A number of runs: they train together, in memory, so at most ``MAX_RUNS``."""
+    check_at_least(count, flag)
+    if count > MAX_RUNS:
+        raise IcilError(f"{flag} must be a count from 1 to {MAX_RUNS} (runs train together), got {count}")
+    return count
+
+
 def check_seed(seed: int, flag: str = "--seed") -> int:
     if not 0 <= seed <= MAX_SEED:
         raise IcilError(f"{flag} must be a whole number from 0 to {MAX_SEED}, got {seed}")
@@ -93,11 +101,12 @@ def parse_seeds(text: str) -> list[int]:
     """``3`` means seeds 0, 1, 2; ``4,7`` means seeds 4 and 7."""
     try:
         if "," in text:
-            seeds = [int(s) for s in text.split(",") if s.strip()]
+            parts = [s for s in text.split(",") if s.strip()]
+            if len(parts) > MAX_RUNS:
+                raise IcilError(f"--seeds lists {len(parts)} seeds; at most {MAX_RUNS} runs train together")
+            seeds = [int(s) for s in parts]
         else:
-            count = int(text)
-            check_at_least(count, "--seeds")
-            seeds = list(range(count))
+            seeds = list(range(check_runs(int(text), "--seeds")))
     except ValueError:
         raise IcilError(f"--seeds must be a count (3) or a list (0,4,7), got {text!r}") from None
     if not seeds:
@@ -225,8 +234,9 @@ def experts_evaluate(
 # --------------------------------------------------------------------------- collect
 
 
-def _collect_pixels(suite: str, n_traj: int, seed: int, out: Path) -> None:
-    """Expert games through the suite's turned training cameras, frames stored once."""
+def _collect_pixels(suite: str, n_traj: int, seed: int, out: Path, into: Path | None = None) -> None:
+    """Expert games through the suite's turned training cameras, frames stored once (written to
+    ``into``, the staging folder of ``out``, where given)."""
     import importlib.metadata
 
     from icil.collect import package_versions
@@ -248,9 +258,9 @@ def _collect_pixels(suite: str, n_traj: int, seed: int, out: Path) -> None:
         "expert": {k: expert.metadata.get(k) for k in ("algo", "env_steps", "training_score_mean100")},
         "versions": {**package_versions(), "ale-py": importlib.metadata.version("ale-py")},
     }
-    path = save_frame_dataset(out, demos, manifest)
+    save_frame_dataset(into or out, demos, manifest)
     counts = ", ".join(f"{n}: {c}" for n, c in zip(demos.env_names, demos.env_counts(), strict=True))
-    console.print(f"{len(demos)} transitions ({counts}), {len(demos.frames) - 1} frames, written to {path}")
+    console.print(f"{len(demos)} transitions ({counts}), {len(demos.frames) - 1} frames, written to {out}")
 
 
 @app.command()
@@ -301,7 +311,7 @@ def collect(
     """Record expert demonstrations in a suite's training environments, or read your own table or Minari datasets."""
     from icil.collect import collect_to_dir
     from icil.data import load_dataset
-    from icil.io import check_output_directory
+    from icil.io import check_output_directory, staged_output
     from icil.suites import get_suite
 
     check_output_directory(out)
@@ -333,15 +343,20 @@ def collect(
         raise IcilError("give --suite and --n-traj (or --from-table FILE for your own data)")
     check_at_least(n_traj, "--n-traj")
     check_new_directory(out)
+    # written beside OUT and moved into place once complete: a failed collect leaves OUT as it was
     if suite in PIXEL_SUITES:
-        _collect_pixels(suite, n_traj, seed, out)
+        with staged_output(out) as staging:
+            _collect_pixels(suite, n_traj, seed, out, into=staging)
         return
     chosen = get_suite(suite, n_spurious=n_spurious, include_id=env_id, stride=stride, protocol=protocol)
-    with console.status(f"collecting {n_traj} trajectories per training environment of {suite}"):
-        path = collect_to_dir(chosen, n_traj, seed, out)
-    counts = load_dataset(path).manifest["counts"]
+    with (
+        staged_output(out) as staging,
+        console.status(f"collecting {n_traj} trajectories per training environment of {suite}"),
+    ):
+        collect_to_dir(chosen, n_traj, seed, staging)
+    counts = load_dataset(out).manifest["counts"]
     console.print(
-        f"dataset written to {path}: " + ", ".join(f"{k} {v} transitions" for k, v in counts.items())
+        f"dataset written to {out}: " + ", ".join(f"{k} {v} transitions" for k, v in counts.items())
     )
 
 
@@ -349,19 +364,19 @@ def _collect_table(source: Path, out: Path, options: dict) -> None:
     """Training sites to OUT (or OUT/train with a test site), the held-out site to OUT/test."""
     from icil.collect import package_versions
     from icil.data import save_dataset
+    from icil.io import staged_output
     from icil.tabular import transitions_from_table
 
     if not source.is_file():
         raise IcilError(f"{source}: file not found")
-    split = options["test_site"] is not None
-    for path in (out / "train", out / "test") if split else (out,):
-        check_new_directory(path)
+    check_new_directory(out)
     train_data, test_data, summary = transitions_from_table(source, **options)
     manifest = {"source": str(source), "table": summary.to_json(), "versions": package_versions()}
     train_dir = out / "train" if test_data is not None else out
-    save_dataset(train_dir, train_data, manifest)
-    if test_data is not None:
-        save_dataset(out / "test", test_data, manifest)
+    with staged_output(out) as staging:  # both datasets, or neither
+        save_dataset(staging / "train" if test_data is not None else staging, train_data, manifest)
+        if test_data is not None:
+            save_dataset(staging / "test", test_data, manifest)
     for line in summary.lines():
         console.print(line, highlight=False)
     console.print(
@@ -371,12 +386,12 @@ def _collect_table(source: Path, out: Path, options: dict) -> None:
 
 def _collect_minari(ids: list[str], out: Path, root: Path | None) -> None:
     """Minari datasets, one environment each, saved as the icil dataset OUT."""
-    from icil.data import load_dataset
+    from icil.frame_data import load_any_dataset
     from icil.minari_io import import_minari_to_dir
 
     check_new_directory(out)
     path = import_minari_to_dir(ids, out, root)
-    counts = load_dataset(path).manifest["counts"]
+    counts = load_any_dataset(path).manifest["counts"]
     console.print(
         f"dataset written to {path}: " + ", ".join(f"{k} {v} transitions" for k, v in counts.items())
     )
@@ -391,23 +406,28 @@ def export(
         Path | None,
         typer.Option(help="Minari's datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"),
     ] = None,
+    run_seed: Annotated[
+        int, typer.Option(help="the training run (icil train's seed) whose test environment is eval_env_spec")
+    ] = 0,
 ) -> None:
-    """Write a dataset in another format: each environment as one Minari dataset."""
-    from icil.minari_io import default_root, export_minari
+    """Write a dataset in another format: each environment as one Minari dataset, with its gymnasium environments."""
+    from icil.minari_io import default_root, export_to_minari
 
     if to != "minari":
         raise IcilError(f"--to {to!r} is not a format icil writes; choose minari")
-    ids = export_minari(dataset, name, minari_root)
-    console.print(f"Minari datasets written under {minari_root or default_root()}: {', '.join(ids)}")
+    check_seed(run_seed, "--run-seed")
+    exported = export_to_minari(dataset, name, minari_root, run_seed)
+    console.print(f"Minari datasets written under {minari_root or default_root()}: {', '.join(exported.ids)}")
+    console.print(exported.note, highlight=False, soft_wrap=True)  # one line, however wide
 
 
 def check_new_directory(path: Path, flag: str = "--out") -> None:
     """Refuse, before any work, an output that cannot be made or already holds something."""
-    from icil.io import check_output_directory
+    from icil.io import check_output_directory, not_empty
 
     check_output_directory(path, flag)
     if path.is_dir() and any(path.iterdir()):
-        raise IcilError(f"{path}: directory is not empty; choose a new {flag} or remove it first")
+        raise not_empty(path, flag)
 
 
 # --------------------------------------------------------------------------- train
@@ -415,6 +435,23 @@ def check_new_directory(path: Path, flag: str = "--out") -> None:
 
 TRAINING_CHECKPOINT = "training"
 """In ``icil train``'s --out while it trains: the checkpoint a stopped training resumes from."""
+
+
+def check_training_directory(out: Path, tensorboard: Path | None = None) -> None:
+    """Refuse an ``icil train --out`` that holds anything but a stopped training's checkpoint (and
+    the --tensorboard folder, when it is inside): a policy is not mixed into other files."""
+    if not out.is_dir():
+        return
+    kept = {TRAINING_CHECKPOINT}
+    if tensorboard is not None and tensorboard.absolute().is_relative_to(out.absolute()):
+        kept |= set(tensorboard.absolute().relative_to(out.absolute()).parts[:1])
+    others = sorted(entry.name for entry in out.iterdir() if entry.name not in kept)
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        raise IcilError(
+            f"{out}: directory is not empty ({shown}) and holds no stopped training; "
+            "choose a new --out or remove it first"
+        )
 
 
 def _say_resumed(console: Console, learner: Method, out: Path) -> Callable[[Resumed], None]:
@@ -450,9 +487,9 @@ def train(
     from icil.algorithms import build_method, get_method
     from icil.algorithms.base import DataSpec
     from icil.algorithms.checkpoint import TrainingCheckpoint
-    from icil.experiments.curves import CurveRecorder, split_for_training, write_history
+    from icil.experiments.curves import HISTORY_FILE, CurveRecorder, split_for_training, write_history
     from icil.frame_data import load_any_dataset
-    from icil.io import check_output_directory
+    from icil.io import check_output_directory, staged_output
     from icil.policy import CONFIG_FILE, from_fit
     from icil.progress import fit_with_progress
 
@@ -461,6 +498,7 @@ def train(
         check_output_directory(tensorboard, "--tensorboard")
     if (out / CONFIG_FILE).exists():
         raise IcilError(f"{out}: a policy is already saved there; choose another --out")
+    check_training_directory(out, tensorboard)
     run_seeds = parse_seeds(seeds)
     overrides: dict[str, str | int] = dict(parse_overrides(set_ or []))
     if steps is not None:
@@ -482,12 +520,16 @@ def train(
     }
     if split is not None:
         info["holdout"] = {"fraction": holdout, "heldout_transitions_per_env": split[1].env_counts().tolist()}
-    path = from_fit(learner, result.state, tuple(run_seeds), info).save(out)
-    curves = write_history(path, result.history, run_seeds)
+    policy = from_fit(learner, result.state, tuple(run_seeds), info)
+    policy.check_finite(f"{out}: nothing saved")
+    # written beside OUT and moved in once complete, policy.json last: OUT never holds half a policy
+    with staged_output(out, merge=True, last=CONFIG_FILE) as staging:
+        policy.save(staging)
+        write_history(staging, result.history, run_seeds)
     checkpoint.remove()
     console.print(
-        f"policy of {len(run_seeds)} run(s) written to {path} ({sum(result.seconds.values()):.1f} s); "
-        f"training curves in {curves}"
+        f"policy of {len(run_seeds)} run(s) written to {out} ({sum(result.seconds.values()):.1f} s); "
+        f"training curves in {out / HISTORY_FILE}"
     )
 
 
@@ -513,6 +555,10 @@ def evaluate(
     from icil.policy import Policy
     from icil.suites import get_suite, suite_from_json
 
+    if out is None and policy.exists() and not policy.is_dir():  # the default --out is inside POLICY
+        raise IcilError(
+            f"--policy {policy}: a file, not a policy directory; give the folder 'icil train' wrote"
+        )
     target = check_output_file(out or policy / ("action_matching.csv" if data else "evaluation.csv"))
     check_at_least(episodes, "--episodes")
     env_names = _str_list(envs)
@@ -879,6 +925,7 @@ def diagnose(
 
     for value, flag in ((n_traj, "--n-traj"), (runs, "--runs"), (steps, "--steps"), (episodes, "--episodes")):
         check_at_least(value, flag)
+    check_runs(runs, "--runs")
     settings = DiagnosisSettings(n_traj=n_traj, runs=runs, steps=steps, episodes=episodes)
     with sweep_progress("diagnosis", console) as on_cell:
         run_diagnosis(
@@ -907,6 +954,7 @@ def demo(
     """BC and ICIL on CartPole: 10 trajectories per training environment, 3 runs."""
     from icil.demo import run_demo
 
+    check_runs(seeds, "--seeds")
     run_demo(out, n_traj=n_traj, seeds=seeds, episodes=episodes, steps=steps, console=console)
 
 
@@ -921,15 +969,30 @@ def main() -> None:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         app()
-    except IcilError as error:
-        err_console.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
-        sys.exit(2)
-    except OSError as error:  # a file system refusal (permissions, disk full): one line, not a traceback
-        err_console.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
+    except (IcilError, OSError) as error:  # OSError: a file system refusal (permissions, disk full)
+        _say_error(user_message(error))
         sys.exit(2)
     except KeyboardInterrupt:
         err_console.print("interrupted")
         sys.exit(130)
+    except Exception as error:  # what icil did not foresee: one line too, the traceback in a log
+        _say_error(f"{user_message(error)} (unexpected: {_log_traceback(error)})")
+        sys.exit(1)
+
+
+def _say_error(message: str) -> None:
+    """The one way an error reaches the user: one line, no traceback (``user_message``)."""
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+
+
+def _log_traceback(error: Exception) -> str:
+    """Where the full traceback of ``error`` was written, said for the error line."""
+    path = crash_log_path()
+    try:
+        write_log(path, " ".join(sys.argv), traceback_text(error))
+    except OSError as failure:
+        return f"the traceback could not be written to {path} ({failure.strerror})"
+    return f"the full traceback is in {path}"
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import numpy as np
 
 from icil.data import Transitions, save_dataset
 from icil.envs.spurious import SpuriousFeatures
+from icil.errors import IcilError
 from icil.experts import load_expert
 from icil.rollout import ActFn, Trajectory, record_episodes
 from icil.suites import ControlSuite
@@ -92,6 +93,14 @@ def _stride_rewards(rewards: np.ndarray, starts: np.ndarray, stride: int) -> np.
 def collect_to_dir(suite: ControlSuite, n_traj: int, seed: int, out: Path) -> Path:
     """Collect and save a dataset directory with its manifest."""
     transitions = collect(suite, n_traj, seed)
+    empty = [
+        name for name, count in zip(transitions.env_names, transitions.env_counts(), strict=True) if not count
+    ]
+    if empty:  # refused before anything is written (a dataset without rows does not load)
+        raise IcilError(
+            f"suite {suite.name}: stride {suite.stride} (--stride) leaves no transition in environment(s) "
+            f"{', '.join(empty)}: each of its {n_traj} episode(s) is shorter than that; use a smaller --stride"
+        )
     expert = load_expert(suite.name)
     manifest = {
         "suite": suite.to_json(),

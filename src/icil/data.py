@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import shutil
+import reprlib
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -24,14 +23,16 @@ from typing import Any, NoReturn, Self
 
 import numpy as np
 
-from icil.errors import IcilError
-from icil.io import staging_directory
+from icil.errors import IcilError, one_line
+from icil.io import not_empty, staged_output
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 _NPZ_MAGIC = b"PK\x03\x04"  # what numpy.load takes as an .npz (zip) archive
 _NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 _INT32 = np.iinfo(np.int32)
+MAX_ENV_NAME = 200
+"""Bytes of an environment (site) name at most: it names the environment's ``.npz`` file."""
 
 _FIELDS: dict[str, tuple[type, int]] = {
     # name: (dtype, number of dimensions)
@@ -237,11 +238,6 @@ def _rows(mask: np.ndarray, limit: int = 10) -> str:
     return shown + (f" ... ({len(rows)} rows)" if len(rows) > limit else "")
 
 
-def one_line(text: object) -> str:
-    """``text`` with every run of whitespace (newlines included) as one space: messages stay one line."""
-    return re.sub(r"\s+", " ", str(text)).strip()
-
-
 @dataclass(frozen=True)
 class Dataset:
     """A loaded dataset directory: the pooled transitions and the manifest they came with."""
@@ -285,11 +281,15 @@ def write_dataset_dir(
         raise IcilError(
             f"{path}: environment names {unsafe!r} cannot name files (no '/', '\\' or leading '.')"
         )
-    if path.exists() and any(path.iterdir()):
-        raise IcilError(f"{path}: directory is not empty; choose a new --out or remove it first")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = staging_directory(path)
-    try:
+    long = [name for name in env_names if len(name.encode()) > MAX_ENV_NAME]
+    if long:
+        raise IcilError(
+            f"{path}: environment name {long[0][:40]!r}... is {len(long[0].encode())} bytes long; it names a "
+            f"file, so at most {MAX_ENV_NAME} bytes"
+        )
+    if path.is_dir() and any(path.iterdir()):
+        raise not_empty(path)
+    with staged_output(path) as staging:  # a link to an empty directory: written where it points
         files = {}
         for index, name in enumerate(env_names):
             files[name] = f"{name}.npz"
@@ -301,12 +301,6 @@ def write_dataset_dir(
             "files": files,
         }
         (staging / MANIFEST).write_text(json.dumps(full_manifest, indent=2, sort_keys=True) + "\n")
-        if path.exists():
-            path.rmdir()
-        os.replace(staging, path)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return path
 
 
@@ -405,6 +399,7 @@ class _ManifestFields:
             raise IcilError(
                 f"{file}: field 'env_names' must be a non-empty list of unique names, got {names!r}"
             )
+        check_provenance(manifest, file)
         return cls(
             env_names=tuple(names),
             n_actions=json_int(manifest["n_actions"], file, "n_actions", 1),
@@ -413,6 +408,23 @@ class _ManifestFields:
             counts=_manifest_counts(manifest.get("counts"), names, file),
             optional_fields=_manifest_optional_fields(manifest.get("optional_fields", []), file),
         )
+
+
+PROVENANCE_FIELDS = ("suite", "table")
+"""Manifest fields that ``icil train`` copies into a policy's ``info``: objects (or null), as the
+policy loader requires."""
+
+
+def check_provenance(manifest: Mapping[str, Any], file: Path) -> None:
+    """Refuse a manifest whose suite or table record is not an object (or null): a policy trained
+    on it could not be loaded."""
+    for key in PROVENANCE_FIELDS:
+        value = manifest.get(key)
+        if value is not None and not isinstance(value, dict):
+            raise IcilError(
+                f"{file}: field '{key}' must be an object (as 'icil collect' writes it) or null, "
+                f"got {reprlib.repr(value)}"
+            )
 
 
 def _manifest_optional_fields(value: Any, file: Path) -> tuple[str, ...]:

@@ -20,7 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from icil.data import MANIFEST, Dataset, EnvRows, _rows, read_json_object, read_npz, write_dataset_dir
+from icil.data import (
+    MANIFEST,
+    Dataset,
+    EnvRows,
+    _rows,
+    check_provenance,
+    read_json_object,
+    read_npz,
+    write_dataset_dir,
+)
 from icil.errors import IcilError
 
 OBSERVATION_KIND = "frames"
@@ -306,6 +315,7 @@ def load_frame_dataset(path: Path) -> Dataset:
         raise IcilError(
             f"{manifest_path}: not a frame dataset (field 'observation' is {manifest.get('observation')!r})"
         )
+    check_provenance(manifest, manifest_path)
     try:
         names = [str(n) for n in manifest["env_names"]]
         n_actions = int(manifest["n_actions"])

@@ -2,7 +2,9 @@
 directory the user gave, output paths checked before any work, and locks for shared outputs.
 
 An atomic write goes to a temporary file in the same folder and is moved into place, so an
-interrupted write never leaves a half-written file where a good one was.
+interrupted write never leaves a half-written file where a good one was; a command's output folder
+is written as a hidden staging folder beside it and moved into place only when the command succeeds
+(``staged_output``), so a failed command leaves the folder as it found it.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import fcntl
 import os
 import re
 import secrets
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +25,9 @@ from icil.errors import IcilError
 SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 LOCK_FILE = ".icil.lock"
 _NAME_MAX, _PATH_MAX = 255, 4096
+_HIDDEN_NAME_KEPT = 200
+"""Bytes of a target's name kept in the name of its hidden temporary file or staging folder
+(``.NAME.`` and 12 hex digits: a name of up to 255 bytes still gives a valid name)."""
 
 
 def check_name(value: object, what: str) -> str:
@@ -46,6 +52,11 @@ def resolve_inside(root: Path, *parts: str | Path) -> Path:
     return target
 
 
+def _hidden_prefix(name: str) -> str:
+    """``.NAME.`` for a temporary entry beside ``NAME``, the name cut to ``_HIDDEN_NAME_KEPT`` bytes."""
+    return f".{os.fsdecode(os.fsencode(name)[:_HIDDEN_NAME_KEPT])}."
+
+
 def _create_new(directory: Path, prefix: str, make) -> Path:
     """A new entry named ``prefix`` + random suffix made by ``make(path)`` (which must fail if it exists)."""
     for _ in range(100):
@@ -65,7 +76,7 @@ def staging_directory(target: Path) -> Path:
     directory moved into place has the permissions of any other directory the user makes.
     """
     target = Path(target)
-    return _create_new(target.parent, f".{target.name}.", lambda p: os.mkdir(p, 0o777))
+    return _create_new(target.parent, _hidden_prefix(target.name), lambda p: os.mkdir(p, 0o777))
 
 
 def atomic_write(path: Path, content: bytes) -> None:
@@ -78,7 +89,7 @@ def atomic_write(path: Path, content: bytes) -> None:
         # O_EXCL: never follow or reuse an existing entry; mode 0666 is reduced by the umask.
         handles.append(os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
 
-    temporary = _create_new(path.parent, f".{path.name}.", make)
+    temporary = _create_new(path.parent, _hidden_prefix(path.name), make)
     try:
         with os.fdopen(handles[0], "wb") as stream:
             stream.write(content)
@@ -86,6 +97,83 @@ def atomic_write(path: Path, content: bytes) -> None:
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+def output_target(path: Path) -> Path:
+    """Where an output directory ``path`` really is: a symbolic link to a directory is followed
+    (outputs go where it points), any other path made absolute (a dangling link is replaced)."""
+    path = Path(path)
+    return path.resolve() if path.is_symlink() and path.is_dir() else path.absolute()
+
+
+@contextlib.contextmanager
+def staged_output(
+    target: Path, flag: str = "--out", merge: bool = False, last: str | None = None
+) -> Iterator[Path]:
+    """A new hidden folder beside ``target`` to write a command's outputs into, moved into place
+    when the block succeeds. When the block fails, the folder and the parent folders made for it
+    are removed: ``target`` is left as it was found.
+
+    ``target`` may be missing or an empty directory (or a symbolic link to one: the outputs go
+    where it points); with ``merge``, a directory whose entries the outputs must not name (each
+    output is moved in, ``last`` after the others).
+    """
+    final = output_target(target)
+    made = _make_parents(final.parent)
+    try:
+        staging = staging_directory(final)
+    except BaseException:
+        _remove_empty(made)
+        raise
+    try:
+        yield staging
+        _publish(staging, final, Path(target), flag, merge, last)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        _remove_empty(made)
+        raise
+
+
+def _make_parents(folder: Path) -> list[Path]:
+    """Make ``folder`` and its missing parents; the folders made, deepest first."""
+    missing = [p for p in (folder, *folder.parents) if not p.exists()]
+    folder.mkdir(parents=True, exist_ok=True)
+    return missing
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for folder in folders:
+        with contextlib.suppress(OSError):  # no longer empty: something else writes there
+            folder.rmdir()
+
+
+def not_empty(path: Path, flag: str = "--out") -> IcilError:
+    """The refusal of an output directory that already holds something."""
+    return IcilError(f"{path}: directory is not empty; choose a new {flag} or remove it first")
+
+
+def _publish(staging: Path, final: Path, shown: Path, flag: str, merge: bool, last: str | None) -> None:
+    """Move ``staging`` into place at ``final`` (a new name, an empty directory, or with ``merge``
+    a directory its entries are moved into); ``shown`` is the path the user gave."""
+    if final.is_dir() and any(final.iterdir()):
+        if not merge:
+            raise not_empty(shown, flag)
+        entries = sorted(staging.iterdir(), key=lambda entry: entry.name == last)
+        clash = [e.name for e in entries if os.path.lexists(final / e.name)]
+        if clash:
+            raise IcilError(
+                f"{shown}: {', '.join(clash)} already there; choose a new {flag} or remove it first"
+            )
+        for entry in entries:
+            os.replace(entry, final / entry.name)
+        staging.rmdir()
+        return
+    try:
+        os.replace(staging, final)  # a new name, or over an empty directory, at once
+    except OSError as error:
+        if final.is_dir() and any(final.iterdir()):  # written into by another process meanwhile
+            raise not_empty(shown, flag) from None
+        raise IcilError(f"{flag} {shown}: cannot move the output into place ({error.strerror})") from None
 
 
 def write_csv(frame: pd.DataFrame, path: Path) -> None:

@@ -185,14 +185,20 @@ class Policy:
             f"suite {suite.name}", obs_dim=suite.obs_dim, n_actions=suite.n_actions, suite=suite.to_json()
         )
 
+    def check_finite(self, where: str) -> Params:
+        """The parameters as numpy arrays, refused (the error starting with ``where``) where a run's
+        are not finite: what ``save`` refuses, checked before a command writes anything."""
+        params = jax.tree.map(np.asarray, self.params)
+        for name, value in _named_leaves(params):
+            _check_finite(value, name, self.seeds, where)
+        return params
+
     def save(self, path: Path) -> Path:
         """Write the policy directory; refuses to overwrite a policy or to save non-finite parameters."""
         path = Path(path)
         if (path / CONFIG_FILE).exists():
             raise IcilError(f"{path}: a policy is already saved there; choose another --out")
-        params = jax.tree.map(np.asarray, self.params)
-        for name, value in _named_leaves(params):
-            _check_finite(value, name, self.seeds, f"{path}: nothing saved")
+        params = self.check_finite(f"{path}: nothing saved")
         config = {
             "schema_version": SCHEMA_VERSION,
             "method": self.method.name,

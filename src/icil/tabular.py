@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from icil.data import Transitions, one_line
+from icil.data import MAX_ENV_NAME, Transitions, one_line
 from icil.errors import IcilError
 
 ROWS_NOTE = "data rows numbered from 1, header excluded"
@@ -174,14 +174,28 @@ def read_table(source: str | Path | pd.DataFrame) -> tuple[pd.DataFrame, str]:
         )
     try:
         if name.endswith(CSV_SUFFIXES):
-            frame = pd.read_csv(path, sep="\t" if ".tsv" in name else ",")
+            sep = "\t" if ".tsv" in name else ","
+            # pandas renames a repeated column name ('x', 'x.1'): the header is checked as written
+            header = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False)
+            _check_header([str(v) for v in header.iloc[0]] if len(header) else [], path)
+            frame = pd.read_csv(path, sep=sep)
         else:
             frame = pd.read_parquet(path)
+    except IcilError:
+        raise
     except Exception as error:  # pandas and pyarrow raise many types
         raise IcilError(
             f"{path}: cannot read the table ({type(error).__name__}: {one_line(error)})"
         ) from None
     return frame.reset_index(drop=True), str(path)
+
+
+def _check_header(names: list[str], path: Path) -> None:
+    repeated = sorted({n for n in names if n and names.count(n) > 1})  # pandas names blank ones apart
+    if repeated:
+        raise IcilError(
+            f"{path}: the header names column(s) {repeated} more than once; each column needs a name of its own"
+        )
 
 
 def _looks_like_text(path: Path, size: int = 65536) -> bool:
@@ -369,12 +383,21 @@ def validate_table(
         )
     if not len(frame):
         raise IcilError(f"{name}: the table has no data rows")
+    for column in (*roles, *columns.covariates):
+        # an hour column of timestamps orders the rows as well as one of numbers
+        _check_cells(frame[column], name, column, numeric=column in (columns.action, *columns.covariates))
     sites = _labels(frame[columns.site], name, columns.site)
     bad = ~sites.map(_is_safe_site_name).to_numpy(bool)
     if bad.any():
         raise IcilError(
             f"{name}: column '{columns.site}': site names must be non-empty, without '/', '\\', control "
             f"characters or a leading '.' (they name files) in rows {_rows(np.flatnonzero(bad) + 1)} ({ROWS_NOTE})"
+        )
+    long = sites.map(lambda site: len(site.encode()) > MAX_ENV_NAME).to_numpy(bool)
+    if long.any():
+        raise IcilError(
+            f"{name}: column '{columns.site}': site names longer than {MAX_ENV_NAME} bytes (they name files) "
+            f"in rows {_rows(np.flatnonzero(long) + 1)} ({ROWS_NOTE}); shorten them"
         )
     return CheckedTable(
         name=name,
@@ -387,6 +410,30 @@ def validate_table(
             c: _numeric(frame[c], name, c, "covariate values", allow_nan=True) for c in columns.covariates
         },
     )
+
+
+def _check_cells(series: pd.Series, name: str, column: str, numeric: bool) -> None:
+    """One plain value per cell (not a list, an array or a table), and in a column of values (the
+    action, covariates) no dates or durations, which pandas would turn into counts of nanoseconds."""
+    if series.dtype == object:
+        nested = series.map(lambda value: isinstance(value, list | tuple | dict | set | np.ndarray))
+        nested = nested.to_numpy(bool)
+        if nested.any():
+            kind = type(series[nested].iloc[0]).__name__
+            raise IcilError(
+                f"{name}: column '{column}': nested values ({kind}) in rows {_rows(np.flatnonzero(nested) + 1)} "
+                f"({ROWS_NOTE}); each cell must hold one value: spread a list over columns of its own"
+            )
+    temporal = (
+        pd.api.types.is_datetime64_any_dtype(series)
+        or pd.api.types.is_timedelta64_dtype(series)
+        or isinstance(series.dtype, pd.PeriodDtype)
+    )
+    if numeric and temporal:
+        raise IcilError(
+            f"{name}: column '{column}': dates or times ({series.dtype}), not numbers; convert the column "
+            "to a number (e.g. hours since admission) before loading"
+        )
 
 
 def _is_safe_site_name(site: str) -> bool:

@@ -504,7 +504,9 @@ def statistics_section(
     figures it wrote: per evaluation environment, the IQM of the normalized return with 95%
     stratified-bootstrap intervals, ICIL's probability of improvement over each other method and,
     in a test environment, a performance profile and an IQM figure (at ``place(stem)``). Nothing
-    for table 2 or rows without a normalized return."""
+    for table 2 or rows without a normalized return. A failed cell's row (no environment, no
+    return) is left out."""
+    rows = rows[rows["status"] == "ok"]
     if kind == "table2" or not pd.to_numeric(rows["normalized_return"], errors="coerce").notna().any():
         return "", []
     layout = LAYOUTS.get(kind, _Layout())

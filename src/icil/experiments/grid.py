@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import itertools
 import json
 import math
@@ -27,7 +28,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from icil.errors import IcilError
+from icil.errors import MAX_RUNS, IcilError
 from icil.experiments.selection import Selection, parse_selection
 from icil.io import check_name
 from icil.pixel_suite import PIXEL_TASKS
@@ -83,6 +84,7 @@ SELECT_CHOICES = ("paper", "train-val")
 _NAME_LISTS = ("suites", "methods", "ablations", "eval_envs")
 _INT_LISTS = {"n_traj": 1, "n_spurious": 0}  # field: smallest value
 _COUNTS = ("runs", "steps", "episodes")
+_MAXIMA = {"runs": MAX_RUNS}  # a cell's runs are trained together, in memory
 _GRID_AXES = {"name": "suites", "n_patients": "n_traj", "n_spurious": "n_spurious"}
 """Suite options a grid sets with its own fields, not in [suite_options] or [[variants]]."""
 Options = tuple[tuple[str, Any], ...]
@@ -235,8 +237,7 @@ class Grid:
             for value in getattr(self, name):
                 check_name(value, f"grid field '{name}'")
         for name in ("runs", "episodes", "steps"):
-            if getattr(self, name) < 1:
-                raise IcilError(f"grid field '{name}' must be at least 1, got {getattr(self, name)}")
+            _check_whole(f"grid field '{name}'", getattr(self, name), 1, _MAXIMA.get(name))
         unknown = [a for a in self.ablations if a not in ABLATIONS]
         if unknown:
             raise IcilError(f"unknown ablation(s) {unknown}; choose from {', '.join(ABLATIONS)}")
@@ -276,7 +277,9 @@ class Grid:
             searched = cell.selection.configs(cell.learner) if cell.selection else [{}]
             for index, config in enumerate(searched):
                 try:
-                    get_method(cell.learner).Config.from_dict({**cell.method_overrides(), **config})
+                    values = {**cell.method_overrides(), **config}
+                    check_config_values(get_method(cell.learner).Config, values)
+                    get_method(cell.learner).Config.from_dict(values)
                 except IcilError as error:
                     which = f", searched config {index} {config}" if index else ""
                     raise IcilError(f"grid config of method {cell.method}{which}: {error}") from None
@@ -381,13 +384,18 @@ def control_suite(name: str, n_spurious: int, options: dict[str, Any]) -> Any:
     """A control suite with a grid's suite options (those of ``icil.suites.get_suite``)."""
     from icil.suites import get_suite
 
-    try:
-        return get_suite(name, n_spurious=n_spurious, **options)
-    except TypeError:
+    parameters = inspect.signature(get_suite).parameters
+    unknown = sorted(set(options) - (set(parameters) - {"name", "n_spurious"}))
+    if unknown:
         raise IcilError(
-            f"suite {name}: unknown suite option(s) in {sorted(options)}; a control suite takes "
+            f"suite {name}: unknown suite option(s) {unknown}; a control suite takes "
             "include_id, stride, protocol, test_factors, noise_std, copied, train_factors and test_laws"
-        ) from None
+        )
+    for key, value in options.items():  # a list where one value belongs fails in the suite's comparisons
+        takes_list = "Sequence" in str(parameters[key].annotation)
+        if isinstance(value, list | tuple | dict) and not takes_list:
+            raise IcilError(f"suite {name}: suite option '{key}' takes one value, got {json.dumps(value)}")
+    return get_suite(name, n_spurious=n_spurious, **options)
 
 
 def pixel_suite(name: str, options: dict[str, Any]) -> Any:
@@ -400,11 +408,13 @@ def pixel_suite(name: str, options: dict[str, Any]) -> Any:
     return PixelSuite(name, **options)
 
 
-def _check_whole(where: str, value: Any, minimum: int) -> None:
+def _check_whole(where: str, value: Any, minimum: int, maximum: int | None = None) -> None:
     if isinstance(value, bool) or not isinstance(value, int):
         raise IcilError(f"{where} must be a whole number, got {value!r}")
     if value < minimum:
         raise IcilError(f"{where} must be at least {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise IcilError(f"{where} must be a whole number from {minimum} to {maximum}, got {value}")
 
 
 def _check_field(name: str, value: Any, where: str) -> None:
@@ -422,7 +432,7 @@ def _check_field(name: str, value: Any, where: str) -> None:
         if len(set(value)) != len(value):
             raise IcilError(f"{where} lists a value twice: {list(value)}")
     elif name in _COUNTS:
-        _check_whole(where, value, 1)
+        _check_whole(where, value, 1, _MAXIMA.get(name))
     elif name == "experiment":
         check_name(value, where)
     elif name == "overrides":
@@ -454,6 +464,30 @@ def _check_field(name: str, value: Any, where: str) -> None:
         for method, fields in value.items():
             check_name(method, f"{where} method")
             _check_finite(f"{where} [{method}]", fields)
+
+
+_CONFIG_FORMS = {tuple: "a list of numbers, e.g. [64, 64]", bool: "true or false", str: "a string"}
+
+
+def check_config_values(config: type, values: dict[str, Any]) -> None:
+    """Each value in the form of its config field: one number, string or switch where the field
+    holds one, a list of numbers where it holds a list (a config compares its values: a list where
+    a number belongs would fail there with Python's own words). Unknown fields are left to the
+    config, which names them."""
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    for name, value in values.items():
+        if name not in defaults:
+            continue
+        kind = type(defaults[name])
+        if kind is tuple:
+            fits = isinstance(value, str) or (
+                isinstance(value, list | tuple) and all(isinstance(v, int | float | str) for v in value)
+            )
+        else:
+            fits = isinstance(value, int | float | str | bool)
+        if not fits:
+            form = _CONFIG_FORMS.get(kind, "one number")
+            raise IcilError(f"config field '{name}' must be {form}, got {json.dumps(value, default=str)}")
 
 
 def _check_suite_options(value: Any, where: str) -> None:
@@ -551,10 +585,13 @@ def load_grid(
     )
     if selection is not None:
         _check_spaces(selection, values.get("methods", ()), source)
-    try:
-        return Grid(**values, selection=selection)
-    except TypeError as error:
-        raise IcilError(f"{path}: incomplete grid ({error})") from None
+    required = [f.name for f in dataclasses.fields(Grid) if f.default is dataclasses.MISSING]
+    missing = [name for name in required if name not in values]
+    if missing:
+        raise IcilError(
+            f"{path}: incomplete grid: field(s) {', '.join(missing)} missing (a grid sets {', '.join(required)})"
+        )
+    return Grid(**values, selection=selection)
 
 
 def _suites_own_grid(

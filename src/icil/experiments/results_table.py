@@ -87,8 +87,10 @@ class ResultsTable:
                 keys = {row_key(row) for row in rows}
                 current = current[~current.apply(lambda r: row_key(r) in keys, axis=1)]
                 current = self._supersede(current, rows, {*earlier_hashes, *(r["config_hash"] for r in rows)})
-            if new.empty or current.empty:
-                self.frame = current if new.empty else new
+            if new.empty:
+                self.frame = current
+            elif current.empty:  # its own columns kept (a user's column too)
+                self.frame = new.reindex(columns=[*new.columns, *extra_columns(current)])
             else:
                 self.frame = pd.concat([current, new], ignore_index=True)
             write_csv(self.frame, self.path)
@@ -125,6 +127,30 @@ class ResultsTable:
 
 def _empty() -> pd.DataFrame:
     return pd.DataFrame(columns=list(ALL_COLUMNS))
+
+
+def extra_columns(frame: pd.DataFrame) -> list[str]:
+    """The columns of ``frame`` that icil does not write (a user's own), in their order."""
+    return [c for c in frame.columns if c not in ALL_COLUMNS]
+
+
+NUMBER_COLUMNS = (
+    "return",
+    "normalized_return",
+    "action_match",
+    "acc",
+    "auc",
+    "apr",
+    "wall_s",
+    "train_s",
+    "eval_s",
+    "val_loglik",
+    *INTERVAL_NAMES,
+)
+"""Columns of numbers (empty where a row has none)."""
+WHOLE_NUMBER_COLUMNS = ("n_traj", "n_spurious", "run", "config_id")
+_WARNED: set[tuple] = set()
+"""Damaged lines already warned about, with the size and time of their file: one warning each."""
 
 
 def read_results(path: Path) -> pd.DataFrame:
@@ -168,10 +194,18 @@ def read_results(path: Path) -> pd.DataFrame:
         if problem is None:
             for column in ("experiment", "suite"):  # they name folders and files
                 check_name(record[header.index(column)], f"{path}: line {line}: {column}")
+            value_problem = _value_problem(record, header)
+            if value_problem is not None:  # not what a write cut short leaves: the row was edited
+                raise IcilError(f"{path}: line {line}: {value_problem}; fix or delete that row")
         elif not last:
             raise IcilError(f"{path}: line {line}: {problem}; fix or delete that row")
         else:
-            log.warning(f"{path}: line {line} dropped ({problem}: a write cut short); its cell runs again")
+            _warn_once(
+                path,
+                len(text),
+                line,
+                f"line {line} dropped ({problem}: a write cut short); its cell runs again",
+            )
             kept = starts[index]
     # a hash of digits only (or digits and one "e") must not be read as a number
     frame = pd.read_csv(
@@ -180,7 +214,23 @@ def read_results(path: Path) -> pd.DataFrame:
     for column, default in OPTIONAL_COLUMNS.items():
         if column not in frame:
             frame[column] = default
-    return frame[list(ALL_COLUMNS)]
+    for column in NUMBER_COLUMNS:  # a 'nan' or 'inf' written by hand reads as text: as a number here
+        if not pd.api.types.is_numeric_dtype(frame[column]):
+            frame[column] = frame[column].map(lambda v: float(v) if isinstance(v, str) else v).astype(float)
+    return frame[[*ALL_COLUMNS, *extra_columns(frame)]]
+
+
+def _warn_once(path: Path, size: int, line: int, message: str) -> None:
+    """Log ``message`` about ``path`` once while the file is unchanged: a sweep reads its table
+    several times before it rewrites it."""
+    try:
+        stamp = path.stat().st_mtime_ns
+    except OSError:
+        stamp = None
+    key = (str(path.resolve()), size, stamp, line)
+    if key not in _WARNED:
+        _WARNED.add(key)
+        log.warning(f"{path}: {message}")
 
 
 def _row_problem(record: list[str], header: list[str]) -> str | None:
@@ -192,11 +242,24 @@ def _row_problem(record: list[str], header: list[str]) -> str | None:
         return f"status {row['status']!r} is not ok or failed"
     if row.get("selection", "paper") not in LABELS:
         return f"selection {row['selection']!r} is not one of {', '.join(LABELS)}"
-    for column in ("n_traj", "n_spurious", "run", "config_id"):
+    for column in WHOLE_NUMBER_COLUMNS:
         try:
             int(row.get(column, -1))
         except ValueError:
             return f"{column} {row[column]!r} is not a whole number"
+    return None
+
+
+def _value_problem(record: list[str], header: list[str]) -> str | None:
+    """A column of numbers holding something else (text, a list), in a whole row."""
+    row = dict(zip(header, record, strict=True))
+    for column in NUMBER_COLUMNS:
+        value = row.get(column, "").strip()
+        if value:
+            try:
+                float(value)
+            except ValueError:
+                return f"column '{column}' holds {value[:40]!r}, not a number"
     return None
 
 

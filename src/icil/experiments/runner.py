@@ -22,7 +22,6 @@ import os
 import shutil
 import subprocess
 import time
-import traceback
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -32,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 import icil
-from icil.errors import IcilError
+from icil.errors import MAX_MESSAGE, IcilError, traceback_text, user_message, write_log
 from icil.experiments.curves import CURVES_FOLDER, SEARCH_FILE, write_curves_csv
 from icil.experiments.grid import Cell, Grid, experiment_folder
 from icil.experiments.results_table import KEY_COLUMNS, ResultsTable, row_key
@@ -67,14 +66,13 @@ class CellOutput(NamedTuple):
     in a selection cell, ``final`` training and held-out scores per run."""
     search: dict[str, Any] | None
     """A selection cell's ``record`` (for configs.json) and ``rows`` (for search.csv)."""
+    traceback: str | None = None
+    """A failed cell's full traceback, for ``errors.log`` beside its table."""
 
 
-def run_cell(cell: Cell, saved: Path | None = None) -> CellOutput:
-    """Train and evaluate one cell; never raises (a failure becomes a ``failed`` row). A selection
-    cell keeps each trained config in ``saved`` and resumes from those found there; any cell keeps
-    a checkpoint of the training in progress there, and resumes from it."""
-    started = time.perf_counter()
-    base = {
+def cell_columns(cell: Cell) -> dict[str, Any]:
+    """The columns that every row of ``cell`` shares in its results table."""
+    return {
         "experiment": cell.experiment,
         "suite": cell.suite,
         "method": cell.method,
@@ -87,22 +85,29 @@ def run_cell(cell: Cell, saved: Path | None = None) -> CellOutput:
         "config_id": -1,
         "val_loglik": math.nan,
     }
+
+
+def run_cell(cell: Cell, saved: Path | None = None) -> CellOutput:
+    """Train and evaluate one cell; never raises (a failure becomes a ``failed`` row). A selection
+    cell keeps each trained config in ``saved`` and resumes from those found there; any cell keeps
+    a checkpoint of the training in progress there, and resumes from it."""
+    started = time.perf_counter()
+    base = cell_columns(cell)
     try:
         rows, train_s, curves, search = _train_and_evaluate(cell, saved)
         if any(not np.isfinite(row.get("return", 0.0)) for row in rows):
             raise IcilError("evaluation returned non-finite returns")
     except Exception as error:  # a failed cell is recorded, and the sweep goes on
-        message = f"{type(error).__name__}: {error}".replace("\n", " ")[:500]
-        detail = traceback.format_exc(limit=3).replace("\n", " | ")[-300:]
         failed = {
             **base,
             "run": -1,
             "env": "",
             "wall_s": round(time.perf_counter() - started, 2),
             "status": "failed",
-            "error": f"{message} [{detail}]",
+            # what a user reads: one line, no traceback; the traceback goes to the log beside the table
+            "error": user_message(error, MAX_MESSAGE),
         }
-        return CellOutput([failed], None, None)
+        return CellOutput([failed], None, None, traceback_text(error))
     wall = time.perf_counter() - started
     timing = {"wall_s": round(wall, 2), "train_s": round(train_s, 2), "eval_s": round(wall - train_s, 2)}
     return CellOutput(
@@ -170,6 +175,14 @@ def _is_done(cell: Cell, finished: set[tuple]) -> bool:
 
 
 CONFIGS_FILE = "configs.json"
+ERRORS_LOG = "errors.log"
+"""Beside a results table: the full traceback of each failed cell (its row's ``error`` is one line)."""
+
+
+def record_failure(path: Path, cell: Cell, text: str) -> None:
+    """Append a failed cell's label, config hash and traceback to ``errors.log``."""
+    with file_lock(path):
+        write_log(path, f"{cell.label()} (config {cell.config_hash()})", text)
 
 
 def record_configs(path: Path, cells: Sequence[Cell], searches: dict[str, Any] | None = None) -> None:
@@ -397,6 +410,8 @@ def _run_grid_locked(
             record_curves(path.parent, cell, output.curves, output.search["rows"] if output.search else None)
         if output.search is not None:
             record_search(path.with_name(SEARCH_FILE), cell, output.search["rows"])
+        if output.traceback is not None:
+            record_failure(path.with_name(ERRORS_LOG), cell, output.traceback)
         tables[path].append(output.rows, earlier_hashes=cell.config_hashes())
         searches = {cell.config_hash(): output.search["record"]} if output.search else None
         record_configs(path.with_name(CONFIGS_FILE), [cell], searches)
