@@ -55,6 +55,9 @@ METRICS = ("acc", "auc", "apr")
 DISPLAY = {
     "valuedice": "VDICE",
     "valuedice-irm": "VDICE-IRM",
+    "bc-vrex": "BC-VREx",
+    "bc-groupdro": "BC-GroupDRO",
+    "bc-coral": "BC-CORAL",
     "clinician": "Clinicians (ceiling)",
     "covariates-only": "Covariates only (reference)",
     "spurious-only": "Spurious only (reference)",
