@@ -396,3 +396,14 @@ def test_a_stopped_frame_evaluation_reads_back_its_finished_rows(demos, tmp_path
     games.clear()
     evaluate_frames.evaluate_frame_policy(other, suite, ["test", "train0"], 2, saved)
     assert len(games) == 4
+
+
+@pytest.mark.parametrize("name", ["bc-vrex", "bc-groupdro", "bc-coral"])
+def test_the_invariance_baselines_train_save_and_act_on_frames(demos, name, tmp_path):
+    method = build_method(name, DataSpec.of(demos), {"steps": 2, "batch_size": 16})
+    result = fit(method, [demos], seeds=[0], chunk_steps=1)
+    assert np.isfinite(result.history[-1]["loss"]).all()
+    policy = Policy(method, jax.vmap(method.policy_params)(result.state), (0,))
+    policy.save(tmp_path / "policy")
+    loaded = Policy.load(tmp_path / "policy")
+    assert np.array_equal(loaded.act(demos.obs[:8]), policy.act(demos.obs[:8]))
