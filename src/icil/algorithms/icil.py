@@ -98,10 +98,6 @@ class ICILConfig(MethodConfig):
     dyn_scale: str = "raw"
     """``standardized`` divides each dimension of L_dyn's squared error by its variance in the batch,
     so that a spurious copy with a large spread does not outweigh the rest (not in the paper)."""
-    grad_clip_norm: float = 0.0
-    """Clip the global norm of each update's gradient to this value before Adam (0: off, the
-    paper's). L_dyn is a sum of squares on raw observations, whose gradient grows with the
-    reconstruction error: at high learning rates one large error feeds the next (not in the paper)."""
     gumbel_temperature: float = 1.0
     ebm_steps: int = 1000
     ebm_batch_size: int = 64
@@ -122,7 +118,6 @@ class ICILConfig(MethodConfig):
         ("energy_weight", 1.0),
         ("dyn_scale", "raw"),
         ("ebm_frame_pool", 2),  # read on frames only
-        ("grad_clip_norm", 0.0),
     )
 
     def __post_init__(self) -> None:
@@ -149,8 +144,6 @@ class ICILConfig(MethodConfig):
         for name in ("inv_weight", "dyn_weight", "mi_weight", "energy_weight"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise IcilError(f"config field '{name}' must be non-negative, got {getattr(self, name)}")
-        if not 0 <= self.grad_clip_norm < float("inf"):
-            raise IcilError(f"config field 'grad_clip_norm' must be non-negative, got {self.grad_clip_norm}")
         if not self.ebm_noise >= 0:
             raise IcilError(f"config field 'ebm_noise' must be non-negative, got {self.ebm_noise}")
         if not 0 <= self.ebm_reinit_prob <= 1:
@@ -325,8 +318,6 @@ class ICIL(Method):
         self.pi = MLP(hidden, spec.n_actions)
         self.energy_net = ebm.energy_network(config.ebm_hidden_sizes)
         self.optimizer = optax.adam(config.learning_rate)
-        if config.grad_clip_norm > 0:
-            self.optimizer = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), self.optimizer)
         self.ebm_optimizer = optax.adam(config.ebm_learning_rate)
         self.pcd = ebm.PCDSettings(
             chain_steps=config.ebm_chain_steps,
