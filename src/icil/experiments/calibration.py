@@ -164,12 +164,7 @@ def choose_variant(frame: pd.DataFrame, rule: VariantRule = RULE) -> Choice:
     ]
     qualifying = [c for c in checks if c.qualifies]
     if not qualifying:
-        failed = "; ".join(
-            f"{c.label}: "
-            + ", ".join(f"condition {x.name} ({x.detail})" for x in c.conditions if not x.passed)
-            for c in checks
-        )
-        return Choice(None, f"no variant qualifies: {failed or 'no calibration rows'}", checks)
+        return none_qualifies(checks)
     ranked = sorted(
         qualifying, key=lambda c: (-round(c.values["bc_gap"], rule.decimals), c.n_spurious, c.label)
     )
@@ -189,6 +184,15 @@ def choose_variant(frame: pd.DataFrame, rule: VariantRule = RULE) -> Choice:
             f"; tied with {', '.join(ties)} at {rule.decimals} decimals, chosen for fewer features / name"
         )
     return Choice(best.label, reason, checks)
+
+
+def none_qualifies(checks: list[VariantCheck]) -> Choice:
+    """The choice where no variant qualifies, naming each variant's failed conditions."""
+    failed = "; ".join(
+        f"{c.label}: " + ", ".join(f"condition {x.name} ({x.detail})" for x in c.conditions if not x.passed)
+        for c in checks
+    )
+    return Choice(None, f"no variant qualifies: {failed or 'no calibration rows'}", checks)
 
 
 def check_variant(label: str, rows: pd.DataFrame, rule: VariantRule = RULE) -> VariantCheck:
@@ -434,8 +438,9 @@ def _outcome(choice: Choice) -> list[str]:
     return [*lines, "", verdict, "", choice.reason, ""]
 
 
-def choice_json(choice: Choice, variants: dict[str, Variant], rule: VariantRule = RULE) -> dict[str, Any]:
-    """``choice.json``: the rule, the chosen variant (None when none qualifies) and every check."""
+def choice_json(choice: Choice, variants: dict[str, Variant], rule: Any = RULE) -> dict[str, Any]:
+    """``choice.json``: the rule (a dataclass: table 2's ``VariantRule``, a control suite's
+    ``ControlRule``), the chosen variant (None when none qualifies) and every check."""
 
     def finite(values: dict[str, float]) -> dict[str, float | None]:
         return {k: (round(v, 6) if math.isfinite(v) else None) for k, v in values.items()}

@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pandas as pd
 
@@ -36,6 +35,8 @@ from icil.experiments.calibration import (
     Condition,
     Variant,
     VariantCheck,
+    choice_json,
+    none_qualifies,
     variant_of,
 )
 from icil.experiments.results_table import read_results
@@ -160,12 +161,7 @@ def choose_variant(frame: pd.DataFrame, variants: dict[str, Variant], rule: Cont
     checks = [check_variant(label, part, rule) for label, part in sorted(frame.groupby("variant"))]
     qualifying = [c for c in checks if c.qualifies]
     if not qualifying:
-        failed = "; ".join(
-            f"{c.label}: "
-            + ", ".join(f"condition {x.name} ({x.detail})" for x in c.conditions if not x.passed)
-            for c in checks
-        )
-        return Choice(None, f"no variant qualifies: {failed or 'no calibration rows'}", checks)
+        return none_qualifies(checks)
 
     def rank(check: VariantCheck) -> tuple:
         noise = variants[check.label].suite_options.get("noise_std", 0.001) if check.label in variants else 0
@@ -279,30 +275,3 @@ def rule_report(choice: Choice, rule: ControlRule, suite: str) -> list[str]:
         )
     verdict = f"**Chosen: {choice.chosen}.**" if choice.chosen else "**No variant qualifies.**"
     return [*lines, "", verdict, "", choice.reason, ""]
-
-
-def choice_json(choice: Choice, variants: dict[str, Variant], rule: ControlRule) -> dict[str, Any]:
-    """``choice.json``: the rule, the chosen variant (None when none qualifies) and every check."""
-
-    def finite(values: dict[str, float]) -> dict[str, float | None]:
-        return {k: (round(float(v), 6) if math.isfinite(v) else None) for k, v in values.items()}
-
-    return {
-        "rule": asdict(rule),
-        "chosen": asdict(variants[choice.chosen]) if choice.chosen else None,
-        "reason": choice.reason,
-        "variants": [
-            {
-                **asdict(variants[c.label]),
-                "values": finite(c.values),
-                "conditions": [asdict(x) for x in c.conditions],
-                "qualifies": c.qualifies,
-            }
-            for c in choice.checks
-        ],
-    }
-
-
-def calibration_root(out: Path, suite: str) -> Path:
-    """Where a suite's calibration tables and choice live inside the results root ``out``."""
-    return Path(out) / CALIBRATION / suite
