@@ -9,11 +9,14 @@ from pathlib import Path
 import pytest
 
 from grids import tiny_grid_toml
-from icil.experiments.results_table import COLUMNS
+from icil.experiments.results_schema import write_schema
+from icil.experiments.results_table import ALL_COLUMNS, COLUMNS
 from in_process import run_icil
 
 GRID = tiny_grid_toml()
 OK_ROW = "figure3,cartpole,bc,1,0,test,45.0,0.05,0.5,,,,3,full,0.1 0.2 0.3,abc123,0.1.0,1.0,0.5,0.5,ok,"
+"""A row's ``COLUMNS``; ``table`` adds the rest (a paper-default row, no intervals)."""
+PAPER_DEFAULT = ",paper,-1," + "," * (len(ALL_COLUMNS) - len(COLUMNS) - 3)
 
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str]:
@@ -45,13 +48,15 @@ def results(content: bytes | str) -> Callable[[Path], list[str]]:
         path = root / "res" / "figure3" / "cartpole" / "results.csv"
         path.parent.mkdir(parents=True)
         path.write_bytes(content if isinstance(content, bytes) else content.encode())
+        write_schema(path.parent)
         return ["report", str(root / "res")]
 
     return make
 
 
 def table(*rows: str) -> str:
-    return ",".join(COLUMNS) + "\n" + "".join(f"{row}\n" for row in rows)
+    """A results table's text: every column, each row's ``COLUMNS`` and then ``PAPER_DEFAULT``."""
+    return ",".join(ALL_COLUMNS) + "\n" + "".join(f"{row}{PAPER_DEFAULT}\n" for row in rows)
 
 
 def args(*argv: str) -> Callable[[Path], list[str]]:
@@ -227,7 +232,11 @@ CASES = [
     ("results-suite-escape", results(table(OK_ROW.replace("cartpole", "../../../../x"))), "not a safe name"),
     ("results-experiment-abs", results(table(OK_ROW.replace("figure3", "/tmp/x", 1))), "not a safe name"),
     ("results-middle-status", results(table(OK_ROW.replace(",ok,", ",maybe,"), OK_ROW)), "line 2: status"),
-    ("results-middle-fields", results(table(OK_ROW + ",extra", OK_ROW)), "line 2: 23 fields"),
+    (
+        "results-middle-fields",
+        results(table(OK_ROW + ",extra", OK_ROW)),
+        f"line 2: {len(ALL_COLUMNS) + 1} fields",
+    ),
     ("results-middle-n-traj", results(table(OK_ROW.replace(",bc,1,", ",bc,one,"), OK_ROW)), "n_traj 'one'"),
     ("report-not-dir", args("report", "{tmp}/nothing"), "not a directory"),
     ("report-no-tables", args("report", "{tmp}"), "no results.csv found"),
@@ -326,6 +335,7 @@ def test_report_never_writes_outside_its_directory(sandbox, capsys):
     # a crafted table: its suite names a file above DIR
     crafted = out / "figure3" / "cartpole" / "results.csv"
     crafted.parent.mkdir(parents=True)
+    write_schema(crafted.parent)
     crafted.write_text(table(OK_ROW.replace(",cartpole,", ",../../../../outside/x,")))
     before = listing(root.parent, out)
     code, stderr = run_cli(["report", str(out)], capsys)
@@ -346,6 +356,7 @@ def test_report_escapes_pipes_in_errors(tmp_path, capsys):
     failed = OK_ROW.replace(",ok,", ',failed,"ValueError: a | b\\n"')
     path = tmp_path / "figure3" / "cartpole" / "results.csv"
     path.parent.mkdir(parents=True)
+    write_schema(path.parent)
     path.write_text(table(OK_ROW, failed.replace(",0,test,", ",-1,,")))
     assert run_cli(["report", str(tmp_path)], capsys)[0] == 0
     report = (path.parent / "report.md").read_text()

@@ -11,6 +11,7 @@ import pytest
 from icil.algorithms import energy as ebm
 from icil.algorithms import mine
 from icil.algorithms.gumbel import straight_through_gumbel_softmax
+from icil.algorithms.train_state import clip_grad_norm
 
 
 def quadratic(x: jax.Array) -> jax.Array:
@@ -123,21 +124,23 @@ def test_pcd_lowers_energy_of_data_relative_to_elsewhere_and_updates_buffer() ->
     assert on_data < far
 
 
-def test_pcd_clips_the_parameter_gradient_when_asked() -> None:
+def test_pcd_clips_the_parameter_gradient_when_its_optimizer_does() -> None:
     network = ebm.energy_network((16,))
-    optimizer = optax.sgd(1.0)  # the update is the (clipped) gradient itself
-    state = ebm.init_energy_state(network, optimizer, jax.random.PRNGKey(0), 3, 64)
+    sgd = optax.sgd(1.0)  # the update is the (clipped) gradient itself
     positives = 3.0 * jnp.ones((8, 3))
-    moved = {}
+    settings = ebm.PCDSettings(chain_steps=2)
+    moved, norms = {}, {}
     for clip in (None, 0.1):
-        settings = ebm.PCDSettings(chain_steps=2, grad_clip_norm=clip)
-        update = jax.jit(lambda s, x, k, c=settings: ebm.pcd_update(network, optimizer, c, s, x, k))
+        optimizer = sgd if clip is None else optax.chain(clip_grad_norm(clip), sgd)
+        state = ebm.init_energy_state(network, optimizer, jax.random.PRNGKey(0), 3, 64)
+        update = jax.jit(lambda s, x, k, o=optimizer: ebm.pcd_update(network, o, settings, s, x, k))
         new, metrics = update(state, positives, jax.random.PRNGKey(1))
         delta = jax.tree.map(lambda a, b: a - b, new.model.params, state.model.params)
-        moved[clip] = float(optax.tree.norm(delta))
-    assert moved[None] == pytest.approx(float(metrics["ebm_grad_norm"]), rel=1e-4)
+        moved[clip], norms[clip] = float(optax.tree.norm(delta)), float(metrics["ebm_grad_norm"])
+    assert moved[None] == pytest.approx(norms[None], rel=1e-4)
     assert moved[0.1] == pytest.approx(0.1, rel=1e-3)
     assert moved[None] > 0.1
+    assert norms[0.1] == norms[None]  # the metric is the gradient's norm before the clip
 
 
 # --------------------------------------------------------------------------- MINE

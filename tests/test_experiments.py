@@ -12,10 +12,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from grids import tiny_grid_toml
+from grids import tiny_grid_toml, write_table
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
-from icil.experiments.results_table import COLUMNS, ResultsTable
+from icil.experiments.results_table import COLUMNS, ResultsTable, read_results
 from icil.experiments.runner import run_grid
 from icil.experiments.sweep_state import partial_folder, saved_configs, sweep_plan
 from icil.experiments.trained_configs import FIT_FILE, config_folder
@@ -169,35 +169,6 @@ def test_cells_in_parallel_worker_processes_give_the_same_table(tmp_path, grid_f
     pd.testing.assert_frame_equal(one, two)
 
 
-def test_rows_from_before_a_config_field_existed_stay_current(tmp_path):
-    grid_file = tmp_path / "edm.toml"
-    grid_file.write_text(tiny_grid_toml(episodes=1, steps=5).replace('["bc"]', '["edm"]'))
-    grid = load_grid("figure3", file=grid_file)
-    (cell,) = grid.cells()
-    current, before_energy_weight = cell.config_hashes()  # EDMConfig.ADDED_FIELDS: energy_weight = 1
-    (path,) = run_grid(grid, tmp_path, jobs=1)
-    table = pd.read_csv(path, dtype={"config_hash": str})
-    assert set(table["config_hash"]) == {current}
-    table["config_hash"] = before_energy_weight  # the rows as a sweep wrote them before the field
-    table.to_csv(path, index=False)
-    ran = []
-    run_grid(grid, tmp_path, jobs=1, on_cell=lambda *args: ran.append(args))
-    assert ran == [] and set(pd.read_csv(path, dtype={"config_hash": str})["config_hash"]) == {
-        before_energy_weight
-    }
-
-    grid_file.write_text(grid_file.read_text() + "\n[overrides]\nenergy_weight = 0.5\n")
-    changed = load_grid("figure3", file=grid_file)
-    (changed_cell,) = changed.cells()
-    assert len(changed_cell.config_hashes()) == 1  # another value: no earlier rows compute it
-    run_grid(changed, tmp_path, jobs=1, on_cell=lambda *args: ran.append(args))
-    assert len(ran) == 1
-    after = pd.read_csv(path, dtype={"config_hash": str})
-    superseded = pd.read_csv(path.with_name("superseded.csv"), dtype={"config_hash": str})
-    assert set(after["config_hash"]) == {changed_cell.config_hash()}  # one config per cell in the table
-    pd.testing.assert_frame_equal(superseded, table)  # the earlier rows, kept beside it
-
-
 COMMITTED = [
     ("figure3", "cartpole"),
     ("figure3", "acrobot"),
@@ -210,14 +181,14 @@ COMMITTED = [
 
 @pytest.mark.parametrize(("experiment", "suite"), COMMITTED)
 def test_the_committed_tables_are_what_a_rerun_keeps(experiment, suite):
-    """Every cell of the paper's grids has its rows in results/ under a hash today's code accepts,
-    so `icil reproduce` reruns nothing there; a changed default that makes them stale fails here."""
+    """Every cell of the paper's grids has its rows in results/ under its hash today, so
+    `icil reproduce` reruns nothing there; a changed default that makes them stale fails here."""
     table = Path(__file__).parents[1] / "results" / experiment / suite / "results.csv"
-    hashes = set(pd.read_csv(table, dtype={"config_hash": str})["config_hash"])
+    hashes = set(read_results(table)["config_hash"])
     stale = [
         cell.label()
         for cell in load_grid(experiment, suites=[suite]).cells()
-        if not hashes & set(cell.config_hashes())
+        if cell.config_hash() not in hashes
     ]
     assert stale == []
 
@@ -246,9 +217,7 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     committed = Path(__file__).parents[1] / "results" / "figure3-selected" / "cartpole" / "results.csv"
     table = pd.read_csv(committed, dtype={"config_hash": str})
     table = table[~((table["method"] == "bc") & (table["n_traj"] == 1)) & (table["method"] != "icil")]
-    copy = tmp_path / "figure3-selected" / "cartpole" / "results.csv"
-    copy.parent.mkdir(parents=True)
-    table.to_csv(copy, index=False)
+    copy = write_table(table, tmp_path / "figure3-selected" / "cartpole" / "results.csv")
     written = copy.read_bytes()
     grid = load_grid("figure3-selected", suites=["cartpole"])
     plan = sweep_plan(grid, tmp_path)
@@ -269,7 +238,7 @@ def test_plan_lists_the_cells_left_to_run_with_their_recorded_times(tmp_path, ca
     assert "to run: cartpole icil N=20 train-val x8 (no recorded time)" in printed
     assert f"{len(grid.cells()) - len(pending)} of {len(grid.cells())} cells already in the tables" in printed
     assert copy.read_bytes() == written  # a plan runs nothing and writes nothing
-    assert sorted(p.name for p in copy.parent.iterdir()) == ["results.csv"]
+    assert sorted(p.name for p in copy.parent.iterdir()) == ["results.csv", "schema.json"]
     # a cell stopped part way: the plan says how many of its configs a rerun reads back
     icil_cell = next(c for c in pending if c.method == "icil" and c.n_traj == 20)
     for config in (0, 1, 2):
@@ -304,25 +273,22 @@ def test_the_report_names_the_methods_that_do_not_fit_their_training_environment
         ]
 
     table = tmp_path / "figure3" / "cartpole" / "results.csv"
-    table.parent.mkdir(parents=True)
     frame = [
         *rows("bc", 1, 1.0),
         *rows("bc", 5, 0.95),
         *rows("valuedice", 5, 0.4),
         *rows("valuedice", 1, 0.3),
     ]
-    pd.DataFrame(frame, columns=list(COLUMNS)).to_csv(table, index=False)
+    write_table(frame, table)
     report_directory(tmp_path)
     text = (table.parent / "report.md").read_text()
     assert "Below 0.9 in train0, so not fitting their own training data: VDICE (N = 1, 5)." in text
-    pd.DataFrame([r for r in frame if r["method"] == "bc"], columns=list(COLUMNS)).to_csv(table, index=False)
+    write_table([r for r in frame if r["method"] == "bc"], table)
     report_directory(tmp_path)
     assert "Every method reaches 0.9 in train0 at every N." in (table.parent / "report.md").read_text()
 
     figure6 = tmp_path / "train-test" / "cartpole" / "results.csv"  # figure 6 has train0 rows too
-    figure6.parent.mkdir(parents=True)
-    rows_6 = [*rows("bc", 1, 1.0, "train-test"), *rows("icil", 1, 0.85, "train-test")]
-    pd.DataFrame(rows_6, columns=list(COLUMNS)).to_csv(figure6, index=False)
+    write_table([*rows("bc", 1, 1.0, "train-test"), *rows("icil", 1, 0.85, "train-test")], figure6)
     report_directory(tmp_path)
     text = (figure6.parent / "report.md").read_text()
     assert "Below 0.9 in train0, so not fitting their own training data: ICIL (N = 1)." in text
@@ -334,10 +300,9 @@ def test_the_report_lists_methods_in_registry_order_whatever_order_the_table_has
     base.update(status="ok", test_factors="1 1 1", run=0, env="test", normalized_return=0.5)
     base.update(train_s=1.0, eval_s=1.0)
     table = tmp_path / "figure3" / "cartpole" / "results.csv"
-    table.parent.mkdir(parents=True)
     finished_first = ["icil", "valuedice", "bc-irm", "bc"]  # the order cells happened to finish in
     rows = [{**base, "method": method, "config_hash": method} for method in finished_first]
-    pd.DataFrame(rows, columns=list(COLUMNS)).to_csv(table, index=False)
+    write_table(rows, table)
     report_directory(tmp_path)
     lines = (table.parent / "report.md").read_text().splitlines()
     listed = [line.split(" | ")[0].removeprefix("| ") for line in lines if line.startswith("| ")]

@@ -20,7 +20,8 @@ from icil.errors import LOG_DIR_VARIABLE, IcilError, user_message
 from icil.experiments import runner
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
-from icil.experiments.results_table import ResultsTable, read_results
+from icil.experiments.results_schema import write_schema
+from icil.experiments.results_table import COLUMNS, ResultsTable, read_results
 from icil.experiments.runner import cell_columns, run_grid
 from icil.experiments.sweep_files import ERRORS_LOG
 from icil.experiments.sweep_state import sweep_plan, table_path
@@ -174,10 +175,11 @@ def test_a_datetime_hour_column_still_orders_the_rows(tmp_path):
 
 @pytest.mark.parametrize("column", ["normalized_return", "return", "acc"])
 def test_text_in_a_numeric_results_column_names_the_line(column, tmp_path, capsys):
-    values = dict(zip(table().splitlines()[0].split(","), OK_ROW.split(","), strict=True))
+    values = dict(zip(COLUMNS, OK_ROW.split(","), strict=True))
     values[column] = "lots"
     path = tmp_path / "res" / "figure3" / "cartpole" / "results.csv"
     path.parent.mkdir(parents=True)
+    write_schema(path.parent)
     path.write_text(table(",".join(values.values()), OK_ROW))
     expected = (str(path), "line 2", f"column '{column}' holds 'lots', not a number")
     refused(capsys, tmp_path, "report", tmp_path / "res", expected=expected)

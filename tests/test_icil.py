@@ -230,12 +230,19 @@ def test_energy_phase_trains_only_the_energy_model(data) -> None:
     assert {"ebm_loss_cd", "ebm_loss_rg"} <= set(metrics)
 
 
-def test_quirks_set_the_langevin_sign() -> None:
+def test_quirks_set_the_langevin_sign_and_the_energy_models_clip() -> None:
     spec = DataSpec(obs_dim=4, n_actions=2, env_names=("a", "b"))
-    assert not ICIL(ICILConfig(), spec).pcd.ascent
-    assert ICIL(ICILConfig(), spec).pcd.grad_clip_norm is None
-    official = ICIL(ICILConfig(quirks="official"), spec).pcd
-    assert official.ascent and official.grad_clip_norm == 0.1
+    paper, official = ICIL(ICILConfig(), spec), ICIL(ICILConfig(quirks="official"), spec)
+    assert not paper.pcd.ascent and official.pcd.ascent
+    params = {"kernel": jnp.zeros((2, 3)), "bias": jnp.zeros(4)}
+    grads = {"kernel": jnp.full((2, 3), 4.0), "bias": jnp.full(4, 1.0)}  # global norm 10
+    for method, seen in ((paper, 1.0), (official, 0.1 / (10.0 + 1e-6))):
+        optimizer = method.ebm_optimizer
+        _, state = optimizer.update(grads, optimizer.init(params), params)
+        # Adam's first moment after one step: (1 - b1) times the gradient it was given
+        (mu,) = optax.tree_utils.tree_get_all_with_path(state, "mu")
+        for leaf, grad in zip(jax.tree.leaves(mu[1]), jax.tree.leaves(grads), strict=True):
+            np.testing.assert_allclose(leaf, 0.1 * seen * grad, rtol=1e-6)
 
 
 # --------------------------------------------------------------------------- per-environment modules

@@ -25,6 +25,8 @@ from icil.errors import IcilError
 from icil.evaluate import action_match_table
 from icil.experiments import table2
 from icil.experiments.figures import report_directory
+from icil.experiments.results_migration import migrate_results
+from icil.experiments.results_schema import SCHEMA_FILE
 from icil.experiments.results_table import ResultsTable
 from icil.experiments.suites import clinical_rows
 from icil.metrics import INTERVAL_NAMES, METRIC_NAMES, action_matching, bootstrap_ci
@@ -355,7 +357,7 @@ def results_row(method: str, row: dict, **extra) -> dict:
     }
 
 
-def test_the_report_shows_the_mean_interval_and_an_older_table_reads_without_one(tmp_path, clinical):
+def test_the_report_shows_the_mean_interval_and_an_older_table_migrates_without_one(tmp_path, clinical):
     suite, data = clinical
     rows = clinical_rows(table2.ceiling_rows(suite, data))
     folder = tmp_path / "table2" / "icu-hospitals"
@@ -368,7 +370,9 @@ def test_the_report_shows_the_mean_interval_and_an_older_table_reads_without_one
     assert f"[{low:.3f}, {high:.3f}]" in text
 
     older = pd.read_csv(folder / "results.csv").drop(columns=list(INTERVAL_NAMES))
-    older.to_csv(folder / "results.csv", index=False)
+    older.to_csv(folder / "results.csv", index=False)  # as a table from before the intervals
+    (folder / SCHEMA_FILE).unlink()
+    migrate_results(tmp_path)
     report_directory(tmp_path)
     text = (folder / "report.md").read_text()
     assert "bootstrap" not in text and "[" not in text.split("### ")[1]

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -24,7 +25,8 @@ from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.holdout import pick, split_holdout
 from icil.experiments.known import check_known
-from icil.experiments.results_table import COLUMNS, KEY_COLUMNS, read_results
+from icil.experiments.results_migration import migrate_results
+from icil.experiments.results_table import ALL_COLUMNS, COLUMNS, KEY_COLUMNS, read_results
 from icil.experiments.runner import run_grid
 from icil.experiments.selection import fit_search, search_cell
 from icil.experiments.suites import demonstrations
@@ -335,9 +337,8 @@ def test_a_resumed_selection_sweep_keeps_its_record_and_the_report_draws_it(swee
     configs = json.loads(table.with_name("configs.json").read_text())
     assert "selection" in configs[grid.cells()[0].config_hash()]
     out = table.parent.parent.parent
-    paper = out / "figure3" / "cartpole" / "results.csv"  # the paper-default table, drawn beside
-    paper.parent.mkdir(parents=True)
-    shutil.copy(Path(__file__).parent / "data" / "results" / "figure3" / "cartpole" / "results.csv", paper)
+    paper = out / "figure3" / "cartpole"  # the paper-default table, drawn beside
+    shutil.copytree(Path(__file__).parent / "data" / "results" / "figure3" / "cartpole", paper)
     names = {path.name for path in report_directory(out)}
     drawn = {f"figure3-selected_cartpole{suffix}.png" for suffix in ("", "_train-val", "_oracle")}
     assert drawn <= names
@@ -367,20 +368,32 @@ def test_a_rerun_cell_moves_its_earlier_search_beside_the_table_and_keeps_the_ot
     assert len(pd.read_csv(tmp_path / SUPERSEDED_SEARCH_FILE)) == len(earlier)
 
 
-def test_an_older_table_without_the_selection_columns_still_loads(tmp_path):
+def test_a_table_from_before_model_selection_reads_once_migrated_and_a_bad_selection_is_refused(tmp_path):
     path = tmp_path / "results.csv"
     row = "figure3,cartpole,bc,1,0,test,45.0,0.05,0.5,,,,3,full,0.1 0.2 0.3,abc123,0.1.0,1.0,0.5,0.5,ok,"
-    path.write_text(",".join(COLUMNS) + "\n" + row + "\n")
+    path.write_text(",".join(COLUMNS) + "\n" + row + "\n")  # as icil 0.1 wrote it
+    with pytest.raises(
+        IcilError,
+        match=re.escape(
+            f"schema 1, and this icil reads schema 2; migrate it once with 'icil results migrate {tmp_path}'"
+        ),
+    ):
+        read_results(path)
+    migrate_results(tmp_path)
     frame = read_results(path)
     assert frame.loc[0, "selection"] == "paper" and frame.loc[0, "config_id"] == -1
-    assert math.isnan(frame.loc[0, "val_loglik"])
+    assert math.isnan(frame.loc[0, "val_loglik"]) and math.isnan(frame.loc[0, "auc_lo"])
     path.write_text(
-        ",".join([*COLUMNS, "selection", "config_id", "val_loglik"])
+        ",".join(ALL_COLUMNS)
         + "\n"
         + row
-        + ",best,0,1.0\n"
+        + ",best,0,1.0"
+        + "," * 6
+        + "\n"
         + row
-        + ",paper,-1,\n"
+        + ",paper,-1,"
+        + "," * 6
+        + "\n"
     )
     with pytest.raises(IcilError, match="line 2: selection 'best'"):
         read_results(path)

@@ -11,6 +11,7 @@ from rliable import metrics
 
 from icil.experiments import statistics
 from icil.experiments.figures import report_directory
+from icil.experiments.results_schema import write_schema
 from icil.experiments.statistics import (
     as_tasks,
     improvement_interval,
@@ -151,6 +152,7 @@ def write_table(root: Path, experiment: str, rows: pd.DataFrame) -> Path:
     path = root / experiment / "cartpole" / "results.csv"
     path.parent.mkdir(parents=True)
     rows.to_csv(path, index=False)
+    write_schema(path.parent)
     return path
 
 

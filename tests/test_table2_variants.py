@@ -195,11 +195,15 @@ def test_the_calibration_grid_has_a_table_per_mechanism_and_k():
     )
 
 
-def test_a_cell_without_variant_keeps_its_hash():
+def test_a_cells_record_and_hash_cover_every_field_empty_ones_too():
     plain = cell("bc")
-    assert "variant" not in plain.as_json() and "suite_options" not in plain.as_json()
-    varied = dataclasses.replace(plain, suite_options=(("test_p", 0.8),))
-    assert varied.config_hash() != plain.config_hash()
+    assert plain.as_json()["variant"] == "" and plain.as_json()["suite_options"] == ()
+    assert plain.as_json()["selection"] is None
+    hashes = {
+        dataclasses.replace(plain, **change).config_hash()
+        for change in ({}, {"suite_options": (("test_p", 0.8),)}, {"variant": "shared"})
+    }
+    assert len(hashes) == 3
 
 
 def test_suite_options_that_the_grid_sets_itself_are_refused():
@@ -334,8 +338,8 @@ def test_the_committed_calibration_files_are_what_the_rule_writes(tmp_path):
     for table in committed.glob("*/*/results.csv"):
         target = tmp_path / table.relative_to(committed)
         target.parent.mkdir(parents=True)
-        target.write_bytes(table.read_bytes())
-        (target.parent / "configs.json").write_bytes(table.with_name("configs.json").read_bytes())
+        for name in ("results.csv", "configs.json", "schema.json"):
+            (target.parent / name).write_bytes(table.with_name(name).read_bytes())
     write_calibration(tmp_path)
     for name in ("calibration.md", "rule.md", "choice.json"):
         assert (tmp_path / name).read_text() == (committed / name).read_text(), name

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,8 +50,6 @@ class EDMConfig(MethodConfig):
     sgld_noise: float = 0.01
     sgld_reinit: float = 0.05
     energy_weight: float = 1.0  # lambda on L_rho + L_rho^2 (1 in the reference code)
-
-    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = (("energy_weight", 1.0),)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -194,7 +192,9 @@ class EDM(NetworkPolicy):
             self.start_range,
             unroll=self.spec.observations.unroll_chains,
         )
-        policy, loss, metrics = optimizer_step(self.optimizer, state.policy, self.loss, batch, samples, step)
+        policy, loss, metrics, _ = optimizer_step(
+            self.optimizer, state.policy, self.loss, batch, samples, step
+        )
         return EDMState(policy, buffer), {"loss": loss, **metrics}
 
     def policy_params(self, state: EDMState) -> Params:

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import optax
 
 from icil.algorithms.nets import MLP
-from icil.algorithms.train_state import TrainState
+from icil.algorithms.train_state import Optimizer, TrainState, optimizer_step
 
 EnergyFn = Callable[[jax.Array], jax.Array]
 """Maps a batch of points ``(n, d)`` to energies ``(n,)``."""
@@ -107,10 +107,10 @@ def draw_chain_starts(
 class PCDSettings:
     """Persistent contrastive divergence settings (Algorithm 1; appendix B values by default).
 
-    ``ascent`` flips the Langevin gradient step (the official code's sign error) and
-    ``grad_clip_norm`` clips the parameter gradient's global norm (the official code clips at 0.1;
-    ``None`` leaves it unclipped, as the paper describes). ``start_range`` is the uniform range of
-    fresh chain starts: U(-1, 1) in the paper; U(0, 1) for pixels scaled to [0, 1].
+    ``ascent`` flips the Langevin gradient step (the official code's sign error; its other quirk, a
+    clip of the parameter gradient, is in the optimiser given to ``pcd_update``). ``start_range`` is
+    the uniform range of fresh chain starts: U(-1, 1) in the paper; U(0, 1) for pixels scaled to
+    [0, 1].
     """
 
     chain_steps: int = 100
@@ -118,7 +118,6 @@ class PCDSettings:
     noise_scale: float = 0.01
     reinit_prob: float = 0.05
     ascent: bool = False
-    grad_clip_norm: float | None = None
     start_range: tuple[float, float] = (-1.0, 1.0)
 
 
@@ -154,7 +153,7 @@ def energy_regularization_loss(energy_pos: jax.Array, energy_neg: jax.Array) -> 
 
 
 def init_energy_state(
-    network: MLP, optimizer: optax.GradientTransformation, key: jax.Array, obs_dim: int, buffer_size: int
+    network: MLP, optimizer: Optimizer, key: jax.Array, obs_dim: int, buffer_size: int
 ) -> EnergyTrainState:
     """Fresh energy parameters, Adam state and a U(-1, 1) buffer of ``buffer_size`` points."""
     param_key, buffer_key = jax.random.split(key)
@@ -166,7 +165,7 @@ def init_energy_state(
 
 def pcd_update(
     network: MLP,
-    optimizer: optax.GradientTransformation,
+    optimizer: Optimizer,
     settings: PCDSettings,
     state: EnergyTrainState,
     positives: jax.Array,
@@ -176,7 +175,9 @@ def pcd_update(
 
     Draw chain starts x^0 from the buffer (fresh U(start_range) with probability ``reinit_prob``), run
     K Langevin steps x^k = x^{k-1} - alpha grad_x E(x^{k-1}) + omega, take x^- = Omega(x^K),
-    step the parameters on grad (L_CD + L_RG), and write x^- back to the buffer slots it came from.
+    step the parameters on grad (L_CD + L_RG) by ``optimizer`` (a clip chained before Adam clips it),
+    and write x^- back to the buffer slots it came from. ``ebm_grad_norm`` is the gradient's norm
+    before any clip.
     """
     start_key, chain_key = jax.random.split(key)
     starts, index = draw_chain_starts(
@@ -203,17 +204,12 @@ def pcd_update(
         rg = energy_regularization_loss(e_pos, e_neg)
         return cd + rg, (cd, rg, e_pos.mean(), e_neg.mean())
 
-    (loss, (cd, rg, e_pos, e_neg)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.model.params)
-    grad_norm = optax.tree.norm(grads)
-    if settings.grad_clip_norm is not None:
-        scale = jnp.minimum(1.0, settings.grad_clip_norm / (grad_norm + 1e-6))
-        grads = jax.tree.map(lambda g: g * scale, grads)
-    model = state.model.apply_gradients(optimizer, grads)
+    model, loss, (cd, rg, e_pos, e_neg), grads = optimizer_step(optimizer, state.model, loss_fn)
     return EnergyTrainState(model, state.buffer.at[index].set(negatives)), {
         "ebm_loss": loss,
         "ebm_loss_cd": cd,
         "ebm_loss_rg": rg,
         "ebm_energy_pos": e_pos,
         "ebm_energy_neg": e_neg,
-        "ebm_grad_norm": grad_norm,
+        "ebm_grad_norm": optax.tree.norm(grads),
     }

@@ -53,7 +53,7 @@ import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,7 +64,7 @@ from icil.algorithms import mine
 from icil.algorithms.gumbel import straight_through_gumbel_softmax
 from icil.algorithms.method import Batch, DataSpec, Method, MethodConfig, Metrics, Params, Phase
 from icil.algorithms.nets import MLP
-from icil.algorithms.train_state import TrainState
+from icil.algorithms.train_state import Optimizer, Successive, TrainState, clip_grad_norm, optimizer_step
 from icil.errors import IcilError
 
 QUIRKS = ("paper", "official")
@@ -74,6 +74,8 @@ REP_NORMS = ("none", "layer")
 REP_NORM_EPS = 1e-6  # as in a LayerNorm: a representation with all dimensions equal stays finite
 DYNAMICS_NETS = ("g_s", "g_eta", "psi")
 """The networks that only L_dyn trains; ``dyn_learning_rate`` sets their Adam's learning rate."""
+POLICY_NETS = ("phi", "pi")
+"""The networks that act (pi on phi's representation); the official quirks step them twice."""
 
 sg = jax.lax.stop_gradient
 
@@ -123,17 +125,6 @@ class ICILConfig(MethodConfig):
     ebm_reinit_prob: float = 0.05
     ebm_frame_pool: int = 2
     """On frames: the energy model sees the stack's newest frame average-pooled by this factor."""
-
-    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = (
-        ("inv_weight", 1.0),
-        ("dyn_weight", 1.0),
-        ("mi_weight", 1.0),
-        ("energy_weight", 1.0),
-        ("dyn_scale", "raw"),
-        ("ebm_frame_pool", 2),  # read on frames only
-        ("rep_norm", "none"),
-        ("dyn_learning_rate", 0.0),
-    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -186,7 +177,6 @@ class ICILState(NamedTuple):
     """One run: the trainable networks with their Adam state, and the energy model's training state."""
 
     nets: TrainState  # params: a dict of every trainable network's parameters
-    extra_opt_state: Any  # official quirk: the second Adam on {phi, pi}; () otherwise
     energy: ebm.EnergyTrainState
 
 
@@ -352,14 +342,15 @@ class ICIL(Method):
         self.pi = MLP(hidden, spec.n_actions)
         self.energy_net = ebm.energy_network(config.ebm_hidden_sizes)
         self.optimizer = network_optimizer(config)
-        self.ebm_optimizer = optax.adam(config.ebm_learning_rate)
+        adam = optax.adam(config.ebm_learning_rate)
+        # The official code clips the energy model's gradient to global norm 0.1; the paper does not.
+        self.ebm_optimizer = optax.chain(clip_grad_norm(0.1), adam) if config.official else adam
         self.pcd = ebm.PCDSettings(
             chain_steps=config.ebm_chain_steps,
             step_size=config.ebm_step_size,
             noise_scale=config.ebm_noise,
             reinit_prob=config.ebm_reinit_prob,
             ascent=config.official,
-            grad_clip_norm=0.1 if config.official else None,
             start_range=observations.sample_range,
         )
 
@@ -418,19 +409,17 @@ class ICIL(Method):
     def _init(self, key: jax.Array) -> ICILState:
         param_key, buffer_key = jax.random.split(key)
         params = init_dense_params(self.param_templates(), param_key)
-        nets = params["nets"]
-        extra = self.optimizer.init(self._policy_part(nets)) if self.config.official else ()
         energy = ebm.EnergyTrainState(
             TrainState.create(self.ebm_optimizer, params["energy"]),
             ebm.init_replay_buffer(
                 buffer_key, self.config.ebm_buffer_size, self.energy_dim, *self.pcd.start_range
             ),
         )
-        return ICILState(TrainState.create(self.optimizer, nets), extra, energy)
+        return ICILState(TrainState.create(self.optimizer, params["nets"]), energy)
 
     @staticmethod
     def _policy_part(tree: dict[str, Any]) -> dict[str, Any]:
-        return {"phi": tree["phi"], "pi": tree["pi"]}
+        return {name: tree[name] for name in POLICY_NETS}
 
     def phases(self) -> Sequence[Phase]:
         return [
@@ -542,18 +531,9 @@ class ICIL(Method):
             terms, extra = self.loss_terms(nets, state.energy.model.params, batch, key)
             return sum(weights.get(name, 1.0) * value for name, value in terms.items()), (terms, extra)
 
-        (_, (terms, extra)), grads = jax.value_and_grad(total_loss, has_aux=True)(state.nets.params)
-        nets = state.nets.apply_gradients(self.optimizer, grads)
-        extra_opt_state = state.extra_opt_state
-        if self.config.official:
-            # The same gradients again, through a second Adam with its own moments.
-            policy = TrainState(self._policy_part(nets.params), extra_opt_state).apply_gradients(
-                self.optimizer, self._policy_part(grads)
-            )
-            nets = nets._replace(params={**nets.params, **policy.params})
-            extra_opt_state = policy.opt_state
+        nets, _, (terms, extra), _ = optimizer_step(self.optimizer, state.nets, total_loss)
         metrics = {f"loss_{name}": value for name, value in terms.items()} | extra
-        return ICILState(nets, extra_opt_state, state.energy), metrics
+        return state._replace(nets=nets), metrics
 
     # ---------------------------------------------------------------- acting
 
@@ -565,21 +545,30 @@ class ICIL(Method):
         return self.pi.apply(params["pi"], s)
 
 
-def network_optimizer(config: ICILConfig) -> optax.GradientTransformation:
-    """The optimiser of the trainable networks (a dict of them, or a part of it): Adam at
-    ``learning_rate``, or with ``dyn_learning_rate`` set, the dynamics networks in an Adam of
-    their own at that rate (Adam is per parameter, so each group steps as it would alone)."""
-    if not config.dyn_learning_rate:
-        return optax.adam(config.learning_rate)
+def network_optimizer(config: ICILConfig) -> Optimizer:
+    """The optimiser of the trainable networks (a dict of them): Adam at ``learning_rate``, or with
+    ``dyn_learning_rate`` set, the dynamics networks in an Adam of their own at that rate (Adam is
+    per parameter, so each group steps as it would alone). With the official quirks, phi and pi
+    (``POLICY_NETS``, no dynamics networks) then take a second step on the same gradients, by an
+    Adam at ``learning_rate`` with moments of its own, the other networks frozen in it."""
+    adam = optax.adam(config.learning_rate)
+    if config.dyn_learning_rate:
 
-    def groups(nets: dict[str, Any]) -> dict[str, Any]:
-        return {
-            name: jax.tree.map(lambda _, n=name: "dynamics" if n in DYNAMICS_NETS else "rest", params)
-            for name, params in nets.items()
-        }
+        def groups(nets: dict[str, Any]) -> dict[str, Any]:
+            return {
+                name: jax.tree.map(lambda _, n=name: "dynamics" if n in DYNAMICS_NETS else "rest", params)
+                for name, params in nets.items()
+            }
 
-    adams = {"dynamics": optax.adam(config.dyn_learning_rate), "rest": optax.adam(config.learning_rate)}
-    return optax.multi_transform(adams, groups)
+        adam = optax.multi_transform({"dynamics": optax.adam(config.dyn_learning_rate), "rest": adam}, groups)
+    if not config.official:
+        return adam
+
+    def policy_or_frozen(nets: dict[str, Any]) -> dict[str, str]:
+        return {name: "policy" if name in POLICY_NETS else "frozen" for name in nets}
+
+    second = {"policy": optax.adam(config.learning_rate), "frozen": optax.set_to_zero()}
+    return Successive((adam, optax.multi_transform(second, policy_or_frozen)))
 
 
 @functools.lru_cache(maxsize=32)

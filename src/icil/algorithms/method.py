@@ -37,11 +37,6 @@ class MethodConfig:
     learning_rate: float = 1e-3
     hidden_sizes: tuple[int, ...] = (64, 64)
 
-    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = ()
-    """Fields added after results were committed, oldest first, each with the value that computes
-    what the config computed before the field existed. While a field keeps that value, rows written
-    before it existed stay current (``icil.experiments.cell.Cell.config_hashes``)."""
-
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)

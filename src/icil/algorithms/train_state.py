@@ -2,8 +2,14 @@
 
 ``TrainState`` is a network's parameters with their optimiser state, as in Flax's ``TrainState``
 and PureJaxRL, minus the optimiser itself, which stays on the method (the state is vmapped over
-runs and must hold arrays only). ``optimizer_step`` is the whole step: gradients of a loss, the
-optimiser's update, the new parameters.
+runs and must hold arrays only). Every parameter update of every method, and of ICIL's energy
+model, is one ``optimizer_step``: gradients of a loss, the optimiser's update, the new parameters;
+``optimizer_steps`` is the same step for several states that each minimise their own loss of one
+forward pass (ValueDICE's nu and actor). What differs between the methods' updates is in their
+optimisers, built where the method builds them: a clip is a transformation chained before Adam
+(``optax.chain(clip_grad_norm(0.1), optax.adam(...))``, the official ICIL code's energy model), a
+second Adam on part of the parameters a ``Successive`` optimiser (the official ICIL code's phi and
+pi).
 
 ``NetworkPolicy`` is the base of the methods that act by the logits of one network on the raw
 observations (BC, RCAL, EDM, ValueDICE's actor). Each computes its imitation risk through one hook,
@@ -26,13 +32,48 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import optax
 
 from icil.algorithms.method import Batch, DataSpec, Method, MethodConfig, Metrics, Params, Phase
+
+
+@dataclass(frozen=True)
+class Successive:
+    """Optimisers that step the parameters one after the other on the same gradients, each with its
+    own state (``TrainState.opt_state`` is the tuple of them): each update is added to the
+    parameters the one before left. The official ICIL code steps phi and pi so, by a second Adam
+    (``icil.algorithms.icil.network_optimizer``); one optax transformation cannot, since adding the
+    sum of two updates rounds differently from adding them in turn. A part of the parameters that
+    an optimiser leaves alone is labelled for ``optax.set_to_zero`` in an ``optax.multi_transform``.
+    """
+
+    optimizers: tuple[optax.GradientTransformation, ...]
+
+    def init(self, params: Params) -> tuple[optax.OptState, ...]:
+        return tuple(optimizer.init(params) for optimizer in self.optimizers)
+
+
+Optimizer = optax.GradientTransformation | Successive
+"""What a ``TrainState`` is stepped by: one optax transformation, or ``Successive`` ones."""
+
+
+def clip_grad_norm(max_norm: float) -> optax.GradientTransformation:
+    """g <- g * min(1, max_norm / (||g|| + 1e-6)), ||g|| the updates' global norm: the rule of
+    PyTorch's ``clip_grad_norm_`` and of the official ICIL code's energy model. Optax's
+    ``clip_by_global_norm`` divides by the norm itself, which rounds differently."""
+
+    def update(updates: optax.Updates, state: optax.EmptyState, params: Params | None = None) -> Any:
+        del params
+        scale = jnp.minimum(1.0, max_norm / (optax.tree.norm(updates) + 1e-6))
+        return jax.tree.map(lambda g: g * scale, updates), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update)
 
 
 class TrainState(NamedTuple):
@@ -47,24 +88,66 @@ class TrainState(NamedTuple):
     carry: Any = None
 
     @classmethod
-    def create(cls, optimizer: optax.GradientTransformation, params: Params, carry: Any = None) -> TrainState:
+    def create(cls, optimizer: Optimizer, params: Params, carry: Any = None) -> TrainState:
         return cls(params, optimizer.init(params), carry)
 
-    def apply_gradients(self, optimizer: optax.GradientTransformation, grads: Params) -> TrainState:
+    def apply_gradients(self, optimizer: Optimizer, grads: Params) -> TrainState:
         """One optimiser update of the parameters along ``grads`` (the carry is kept)."""
+        if isinstance(optimizer, Successive):
+            params, opt_states = self.params, []
+            for inner, opt_state in zip(optimizer.optimizers, self.opt_state, strict=True):
+                updates, opt_state = inner.update(grads, opt_state, params)
+                params = optax.apply_updates(params, updates)
+                opt_states.append(opt_state)
+            return TrainState(params, tuple(opt_states), self.carry)
         updates, opt_state = optimizer.update(grads, self.opt_state, self.params)
         return TrainState(optax.apply_updates(self.params, updates), opt_state, self.carry)
 
 
+def optimizer_steps(
+    steps: Sequence[tuple[Optimizer, TrainState]],
+    loss_fn: Callable[..., tuple[Sequence[jax.Array], Any]],
+    *args: Any,
+) -> tuple[tuple[TrainState, ...], tuple[jax.Array, ...], Any, tuple[Params, ...]]:
+    """One step of each ``(optimizer, state)`` of ``steps`` on its own loss, from one forward pass.
+
+    ``loss_fn(params, *args) -> (losses, aux)`` takes the states' parameters as a tuple, in the
+    order of ``steps``, and gives one scalar loss per state. Each state steps along the gradient of
+    its loss with respect to its own parameters only, all at the parameters before the step (a
+    min-max game: ValueDICE's nu minimises J + 10 GP while its actor minimises -J). Each gradient is
+    one pullback of the forward pass, by the unit cotangent of that loss. Returns the new states,
+    the losses, aux and the gradients the states stepped along.
+    """
+    params = tuple(state.params for _, state in steps)
+    losses, pullback, aux = jax.vjp(lambda p: loss_fn(p, *args), params, has_aux=True)
+    grads = []
+    for index in range(len(steps)):
+        unit = tuple(
+            jnp.ones_like(loss) if i == index else jnp.zeros_like(loss) for i, loss in enumerate(losses)
+        )
+        (every,) = pullback(unit)
+        grads.append(every[index])
+    states = tuple(
+        state.apply_gradients(optimizer, grad) for (optimizer, state), grad in zip(steps, grads, strict=True)
+    )
+    return states, tuple(losses), aux, tuple(grads)
+
+
 def optimizer_step(
-    optimizer: optax.GradientTransformation,
+    optimizer: Optimizer,
     state: TrainState,
     loss_fn: Callable[..., tuple[jax.Array, Any]],
     *args: Any,
-) -> tuple[TrainState, jax.Array, Any]:
-    """Minimise ``loss_fn(params, *args) -> (loss, aux)`` by one step: the new state, the loss, aux."""
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, *args)
-    return state.apply_gradients(optimizer, grads), loss, aux
+) -> tuple[TrainState, jax.Array, Any, Params]:
+    """Minimise ``loss_fn(params, *args) -> (loss, aux)`` by one step: the new state, the loss, aux
+    and the gradient (``optimizer_steps`` of one state; the same program as ``jax.value_and_grad``)."""
+
+    def losses(params: tuple[Params], *rest: Any) -> tuple[tuple[jax.Array], Any]:
+        loss, aux = loss_fn(params[0], *rest)
+        return (loss,), aux
+
+    (state,), (loss,), aux, (grads,) = optimizer_steps([(optimizer, state)], losses, *args)
+    return state, loss, aux, grads
 
 
 class ScaledRisk(NamedTuple):
@@ -127,7 +210,7 @@ class NetworkPolicy(Method):
     def build_policy_network(self) -> nn.Module:
         return self.spec.observations.encoder(self.config.hidden_sizes, self.spec.n_actions)
 
-    def build_optimizer(self) -> optax.GradientTransformation:
+    def build_optimizer(self) -> Optimizer:
         return optax.adam(self.config.learning_rate)
 
     def init_policy(self, key: jax.Array) -> TrainState:
@@ -186,7 +269,7 @@ class SingleLossPolicy(NetworkPolicy):
     def update(
         self, state: TrainState, batch: Batch, key: jax.Array, step: jax.Array
     ) -> tuple[TrainState, Metrics]:
-        state, loss, (metrics, carry) = optimizer_step(
+        state, loss, (metrics, carry), _ = optimizer_step(
             self.optimizer, state, self.loss, batch, step, state.carry
         )
         return state._replace(carry=carry), {"loss": loss, **metrics}

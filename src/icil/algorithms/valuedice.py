@@ -56,7 +56,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -67,7 +67,7 @@ import optax
 from icil.algorithms import irm
 from icil.algorithms.gumbel import straight_through_gumbel_softmax
 from icil.algorithms.method import Batch, MethodConfig, Metrics, Params, Phase
-from icil.algorithms.train_state import ImitationRisk, NetworkPolicy, ScaledRisk, TrainState
+from icil.algorithms.train_state import ImitationRisk, NetworkPolicy, ScaledRisk, TrainState, optimizer_steps
 from icil.errors import IcilError
 
 EPS = float(np.finfo(np.float32).eps)
@@ -85,8 +85,6 @@ class ValueDICEConfig(MethodConfig):
     gumbel_temperature: float = 1.0
     adam_eps: float = 1e-7
     normalize_states: bool = False
-
-    ADDED_FIELDS: ClassVar[tuple[tuple[str, Any], ...]] = (("normalize_states", False),)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -434,21 +432,11 @@ class ValueDICE(NetworkPolicy):
             batch = batch._replace(
                 obs=normalize(batch.obs, mean, scale), next_obs=normalize(batch.next_obs, mean, scale)
             )
-        (nu_loss, actor_loss), pullback, metrics = jax.vjp(
-            lambda nu, actor: self.losses(nu, actor, batch, key, step),
-            state.nu.params,
-            state.actor.params,
-            has_aux=True,
+        (nu, actor), (nu_loss, actor_loss), metrics, _ = optimizer_steps(
+            [(self.nu_optimizer, state.nu), (self.optimizer, state.actor)],
+            lambda params: self.losses(*params, batch, key, step),
         )
-        one, zero = jnp.ones_like(nu_loss), jnp.zeros_like(nu_loss)
-        nu_grads, _ = pullback((one, zero))
-        _, actor_grads = pullback((zero, one))
-        new_state = ValueDICEState(
-            state.actor.apply_gradients(self.optimizer, actor_grads),
-            state.nu.apply_gradients(self.nu_optimizer, nu_grads),
-            moments,
-        )
-        return new_state, {"loss": nu_loss, "actor_loss": actor_loss, **metrics}
+        return ValueDICEState(actor, nu, moments), {"loss": nu_loss, "actor_loss": actor_loss, **metrics}
 
     def policy_params(self, state: ValueDICEState) -> Params:
         """The actor's parameters, with the observation moments where states are normalised."""

@@ -3,7 +3,8 @@
 The app is assembled here, its commands in help order, from one module per command group:
 ``experts`` (``experts.py``), ``collect`` and ``export`` (``datasets.py``), ``train``, ``evaluate``,
 ``predict`` and ``export-policy`` (``policies.py``), ``reproduce``, ``report`` and ``diagnose``
-(``experiments.py``), ``demo`` (``demo.py``). ``main`` is the console script: an error is one line.
+(``experiments.py``), ``results migrate`` (``results.py``), ``demo`` (``demo.py``). ``main`` is
+the console script: an error is one line.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from icil.cli import datasets, demo, experiments, experts, policies
+from icil.cli import datasets, demo, experiments, experts, policies, results
 from icil.cli.console import console, err_console
 from icil.errors import IcilError, crash_log_path, traceback_text, user_message, write_log
 
@@ -27,6 +28,7 @@ app = typer.Typer(
 )
 experts_app = typer.Typer(help="Train, export and evaluate the expert policies.", no_args_is_help=True)
 app.add_typer(experts_app, name="experts")
+results_app = typer.Typer(help="Keep results folders readable by this icil.", no_args_is_help=True)
 
 
 def _print_version(value: bool) -> None:
@@ -78,6 +80,8 @@ app.command("export-policy")(policies.export_policy_command)
 app.command()(experiments.reproduce)
 app.command()(experiments.report)
 app.command()(experiments.diagnose)
+app.add_typer(results_app, name="results")
+results_app.command("migrate")(results.migrate)
 app.command()(demo.demo)
 
 

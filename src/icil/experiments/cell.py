@@ -1,8 +1,8 @@
-"""A grid cell: one method trained over all its runs on one suite setting, and its config hashes.
+"""A grid cell: one method trained over all its runs on one suite setting, and its config hash.
 
 A cell's ``config_hash`` names its rows in a results table (and its curves and configs beside
-it); ``config_hashes`` adds the hashes its rows had before its method's later config fields
-existed, so that those rows stay current.
+it): a digest of every field of the cell and of its method's full resolved config (results schema
+2, ``icil.experiments.results_schema``).
 """
 
 from __future__ import annotations
@@ -91,36 +91,19 @@ class Cell:
             return None
 
     def config_hash(self) -> str:
-        """A hash of everything that determines the cell's numbers (not its wall time), including the
-        method's resolved config, so that changing a default makes earlier rows stale."""
-        return _digest({**self._hashed_content(), "method_config": self.method_config()})
-
-    def config_hashes(self) -> tuple[str, ...]:
-        """The cell's hash, then the hashes its rows had before each of its method's later fields
-        existed (newest first), as long as those fields keep the values they are computed with."""
-        content, config = self._hashed_content(), self.method_config()
-        hashes = [_digest({**content, "method_config": config})]
-        for earlier in _configs_before_added_fields(self.learner, config):
-            hashes.append(_digest({**content, "method_config": earlier}))
-        return tuple(dict.fromkeys(hashes))
-
-    def _hashed_content(self) -> dict[str, Any]:
-        """What the hash covers besides the method's config."""
-        content = {**self.as_json(), "overrides": sorted(self.method_overrides().items())}
+        """A hash of everything that determines the cell's numbers (not its wall time): every field
+        of the cell and its method's resolved config, so that changing a default makes earlier rows
+        stale."""
+        content: dict[str, Any] = {"cell": self.as_json(), "method_config": self.method_config()}
         if self.suite in PIXEL_TASKS:  # the pixel expert is still training: new weights, new demonstrations
             from icil.experts.atari import weights_digest
 
             content["demonstrator"] = weights_digest(self.suite)
-        return content
+        return content_digest(content)
 
     def as_json(self) -> dict[str, Any]:
-        """The cell's fields; ``selection``, ``variant`` and ``suite_options`` only where set, so
-        that a cell keeps the hash it had before those existed."""
-        fields = dataclasses.asdict(self)
-        for name in ("selection", "variant", "suite_options"):
-            if not fields[name]:
-                del fields[name]
-        return fields
+        """The cell's fields, every one (an empty ``selection``, ``variant`` or ``suite_options`` too)."""
+        return dataclasses.asdict(self)
 
     def label(self) -> str:
         extra = f" {self.variant}" if self.variant else ""
@@ -130,21 +113,6 @@ class Cell:
         return f"{self.suite} {self.method} N={self.n_traj}{extra}"
 
 
-def _digest(content: dict[str, Any]) -> str:
+def content_digest(content: dict[str, Any]) -> str:
+    """The 12 hex digits that name ``content`` (JSON with sorted keys, SHA-256)."""
     return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()[:12]
-
-
-def _configs_before_added_fields(learner: str, config: dict[str, Any] | None) -> list[dict[str, Any]]:
-    """``config`` as it was before each of the learner's ``ADDED_FIELDS`` existed, newest first;
-    none from the newest added field whose value differs from its earlier one."""
-    from icil.algorithms import METHODS, get_method
-
-    if config is None or learner not in METHODS:
-        return []
-    earlier, configs = dict(config), []
-    for name, value in reversed(get_method(learner).Config.ADDED_FIELDS):
-        if earlier.get(name) != value:
-            break
-        del earlier[name]
-        configs.append(dict(earlier))
-    return configs

@@ -1,11 +1,12 @@
-"""``results.csv``: one row per (cell, run, evaluation environment) of an experiment grid."""
+"""``results.csv``: one row per (cell, run, evaluation environment) of an experiment grid, every
+column in every row, in the folder's results schema (``icil.experiments.results_schema``)."""
 
 from __future__ import annotations
 
 import csv
 import logging
 import math
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Sequence
 from io import StringIO
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from typing import Any
 import pandas as pd
 
 from icil.errors import IcilError
+from icil.experiments.results_schema import check_schema, write_schema
 from icil.experiments.search_space import LABELS
 from icil.io import check_name, file_lock, stacked, write_csv
 from icil.metrics import INTERVAL_NAMES
@@ -42,13 +44,12 @@ COLUMNS = (
     "error",
 )
 SELECTION_COLUMNS: dict[str, Any] = {"selection": "paper", "config_id": -1, "val_loglik": math.nan}
-"""Columns added with model selection, and the values that a table written before them means:
-a paper-default cell, no searched config, no held-out log-likelihood."""
+"""The model-selection columns, and the values of a row appended without them: a paper-default
+cell, no searched config, no held-out log-likelihood."""
 INTERVAL_COLUMNS: dict[str, float] = dict.fromkeys(INTERVAL_NAMES, math.nan)
-"""Bootstrap intervals of ACC, AUC and APR (clinical rows); NaN in other rows and in a table
-written before them."""
-OPTIONAL_COLUMNS = {**SELECTION_COLUMNS, **INTERVAL_COLUMNS}
-ALL_COLUMNS = (*COLUMNS, *OPTIONAL_COLUMNS)
+"""Bootstrap intervals of ACC, AUC and APR (clinical rows); NaN in other rows."""
+ALL_COLUMNS = (*COLUMNS, *SELECTION_COLUMNS, *INTERVAL_COLUMNS)
+"""Every column icil writes, in its order; a table holds each of them."""
 KEY_COLUMNS = ("experiment", "suite", "method", "n_traj", "n_spurious", "ablation", "config_hash")
 
 
@@ -62,7 +63,7 @@ class ResultsTable:
     """``results.csv`` of one experiment and suite, rewritten atomically on every append.
 
     An append re-reads the table under its lock and merges, so rows that another process added
-    since this one loaded it are kept.
+    since this one loaded it are kept. Every write marks the folder with the current results schema.
     """
 
     def __init__(self, path: Path) -> None:
@@ -73,11 +74,10 @@ class ResultsTable:
         frame = self.frame if not retry_failed else self.frame[self.frame["status"] == "ok"]
         return {row_key(row) for row in frame[list(KEY_COLUMNS)].to_dict("records")}
 
-    def append(self, rows: Sequence[dict[str, Any]], earlier_hashes: Collection[str] = ()) -> None:
-        """Add a cell's rows. Rows of the same cell under another config hash (not one of
-        ``earlier_hashes``, the hashes the cell's rows had before its config's later fields existed)
-        move to ``superseded.csv`` beside the table: a table holds one config per cell, and the
-        rows of an earlier one are kept. Paper-default and selected rows are different cells."""
+    def append(self, rows: Sequence[dict[str, Any]]) -> None:
+        """Add a cell's rows. Rows of the same cell under another config hash move to
+        ``superseded.csv`` beside the table: a table holds one config per cell, and the rows of an
+        earlier one are kept. Paper-default and selected rows are different cells."""
         # a row without a choice is a paper-default one (and config_id stays a whole number on disk)
         new = pd.DataFrame([{**SELECTION_COLUMNS, **row} for row in rows], columns=list(ALL_COLUMNS))
         with file_lock(self.path):
@@ -86,14 +86,14 @@ class ResultsTable:
                 # A retried failed cell replaces its failed row.
                 keys = {row_key(row) for row in rows}
                 current = current[~current.apply(lambda r: row_key(r) in keys, axis=1)]
-                current = self._supersede(current, rows, {*earlier_hashes, *(r["config_hash"] for r in rows)})
+                current = self._supersede(current, rows, {r["config_hash"] for r in rows})
             if new.empty:
                 self.frame = current
             elif current.empty:  # its own columns kept (a user's column too)
                 self.frame = new.reindex(columns=[*new.columns, *extra_columns(current)])
             else:
                 self.frame = pd.concat([current, new], ignore_index=True)
-            write_csv(self.frame, self.path)
+            self._write()
 
     def _supersede(
         self, current: pd.DataFrame, rows: Sequence[dict[str, Any]], kept: set[str]
@@ -122,7 +122,13 @@ class ResultsTable:
         with file_lock(self.path):
             current = read_results(self.path) if self.path.exists() else self.frame
             self.frame = order(current)
-            write_csv(self.frame, self.path)
+            self._write()
+
+    def _write(self) -> None:
+        """The table on disk (atomically), its folder marked with the current results schema (first:
+        the table was read in it, or is the folder's first)."""
+        write_schema(self.path.parent)
+        write_csv(self.frame, self.path)
 
 
 def _empty() -> pd.DataFrame:
@@ -158,9 +164,9 @@ def read_results(path: Path) -> pd.DataFrame:
 
     A damaged last row (a partial line, a wrong number of fields, a status other than ok or
     failed: what a write cut short leaves) is dropped with a warning, so its cell runs again;
-    damage anywhere else, or a suite or experiment that is not a safe name, is an error. A table
-    written before model selection (without ``SELECTION_COLUMNS``) reads as paper-default rows,
-    and one written before intervals (without ``INTERVAL_COLUMNS``) with NaN bounds.
+    damage anywhere else, or a suite or experiment that is not a safe name, is an error. So is a
+    table of another results schema than this icil's (``check_schema``: an older one names the
+    command that migrates it) and a table without one of ``ALL_COLUMNS``.
     """
     path = Path(path)
     try:
@@ -177,6 +183,12 @@ def read_results(path: Path) -> pd.DataFrame:
     missing = [c for c in COLUMNS if c not in header]
     if missing:
         raise IcilError(f"{path}: column(s) {', '.join(missing)} missing; is it an icil results table?")
+    check_schema(path)
+    missing = [c for c in ALL_COLUMNS if c not in header]
+    if missing:
+        raise IcilError(
+            f"{path}: column(s) {', '.join(missing)} missing; write every column of a results table"
+        )
     records, starts = [], []
     start = reader.line_num
     try:
@@ -211,9 +223,6 @@ def read_results(path: Path) -> pd.DataFrame:
     frame = pd.read_csv(
         StringIO("".join(lines[:kept])), keep_default_na=False, na_values=[""], dtype={"config_hash": str}
     )
-    for column, default in OPTIONAL_COLUMNS.items():
-        if column not in frame:
-            frame[column] = default
     for column in NUMBER_COLUMNS:  # a 'nan' or 'inf' written by hand reads as text: as a number here
         if not pd.api.types.is_numeric_dtype(frame[column]):
             frame[column] = frame[column].map(lambda v: float(v) if isinstance(v, str) else v).astype(float)
@@ -240,11 +249,11 @@ def _row_problem(record: list[str], header: list[str]) -> str | None:
     row = dict(zip(header, record, strict=True))
     if row["status"] not in STATUSES:
         return f"status {row['status']!r} is not ok or failed"
-    if row.get("selection", "paper") not in LABELS:
+    if row["selection"] not in LABELS:
         return f"selection {row['selection']!r} is not one of {', '.join(LABELS)}"
     for column in WHOLE_NUMBER_COLUMNS:
         try:
-            int(row.get(column, -1))
+            int(row[column])
         except ValueError:
             return f"{column} {row[column]!r} is not a whole number"
     return None
@@ -265,7 +274,7 @@ def _value_problem(record: list[str], header: list[str]) -> str | None:
 
 def _cell_of(row: Any) -> tuple:
     """A row's cell without its config: a paper-default cell and a selection cell are two cells."""
-    selection = row["selection"] if "selection" in row else SELECTION_COLUMNS["selection"]
+    selection = row.get("selection", SELECTION_COLUMNS["selection"])  # an appended row may leave it out
     return (*row_key(row)[:-1], selection == SELECTION_COLUMNS["selection"])
 
 

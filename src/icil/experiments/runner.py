@@ -41,7 +41,6 @@ from icil.experiments.sweep_files import (
 from icil.experiments.sweep_state import (
     EVALUATION_FOLDER,
     cell_key,
-    cell_keys,
     partial_folder,
     pending_cells,
     remove_partial,
@@ -214,7 +213,7 @@ def _run_grid_locked(
             record_search(path.with_name(SEARCH_FILE), cell, output.search["rows"])
         if output.traceback is not None:
             record_failure(path.with_name(ERRORS_LOG), cell, output.traceback)
-        tables[path].append(output.rows, earlier_hashes=cell.config_hashes())
+        tables[path].append(output.rows)
         searches = {cell.config_hash(): output.search["record"]} if output.search else None
         record_configs(path.with_name(CONFIGS_FILE), [cell], searches)
         if output.rows[0]["status"] == "ok":  # a failed cell keeps them for --retry-failed
@@ -236,7 +235,7 @@ def _in_grid_order(frame: pd.DataFrame, cells: Sequence[Cell]) -> pd.DataFrame:
     """Rows sorted by their cell's place in the grid (a stable sort; rows of other cells last)."""
     if frame.empty:
         return frame
-    place = {key: index for index, cell in enumerate(cells) for key in cell_keys(cell)}
+    place = {cell_key(cell): index for index, cell in enumerate(cells)}
     order = frame.apply(lambda row: place.get(row_key(row), len(place)), axis=1)
     return frame.iloc[np.argsort(order.to_numpy(), kind="stable")].reset_index(drop=True)
 

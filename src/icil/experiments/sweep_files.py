@@ -91,7 +91,7 @@ def record_search(path: Path, cell: Cell, rows: Sequence[dict[str, Any]]) -> Non
         current = _read_search(path)
         if current is not None and not current.empty:
             same_cell = np.logical_and.reduce([current[name] == key[name] for name in KEY_COLUMNS[:-1]])
-            earlier = same_cell & ~current["config_hash"].isin(cell.config_hashes())
+            earlier = same_cell & (current["config_hash"] != key["config_hash"])
             if earlier.any():
                 superseded = path.with_name(SUPERSEDED_SEARCH_FILE)
                 write_csv(stacked(_read_search(superseded), current[earlier]), superseded)

@@ -2,8 +2,7 @@
 their tables (what a sweep would run, and what they may cost), and the partial work a stopped
 sweep left of its cells (a selection cell's trained configs, a training checkpoint).
 
-A cell is done when its table holds rows under its key and one of its config hashes
-(``Cell.config_hashes``: its rows stay current when its method gains a config field).
+A cell is done when its table holds rows under its key and its config hash.
 """
 
 from __future__ import annotations
@@ -25,15 +24,6 @@ from icil.io import resolve_inside
 def cell_key(cell: Cell) -> tuple:
     """What names the cell's rows in its results table: its key and its config hash."""
     return (*cell.key, cell.config_hash())
-
-
-def cell_keys(cell: Cell) -> list[tuple]:
-    """The cell's key, then the keys its rows had before its method's later config fields existed."""
-    return [(*cell.key, config_hash) for config_hash in cell.config_hashes()]
-
-
-def _is_done(cell: Cell, finished: set[tuple]) -> bool:
-    return any(key in finished for key in cell_keys(cell))
 
 
 PARTIAL_FOLDER = "partial"
@@ -93,7 +83,7 @@ def pending_cells(
 ) -> list[Cell]:
     """The cells not yet in their tables (nor failed there, unless ``retry_failed``)."""
     finished = {path: table.finished(retry_failed) for path, table in tables.items()}
-    return [cell for cell in cells if not _is_done(cell, finished[table_path(out, cell)])]
+    return [cell for cell in cells if cell_key(cell) not in finished[table_path(out, cell)]]
 
 
 def sweep_plan(grid: Grid, out: Path, retry_failed: bool = False) -> list[tuple[Cell, float | None]]:

@@ -21,10 +21,8 @@ def draw_table2(suite: str, frame: pd.DataFrame, path: Path) -> str:
     and hospital, and a bar plot."""
     ok = frame[frame["status"] == "ok"]
     stats = ok.groupby(["method", "env"], sort=False)[list(METRICS)].agg(["mean", "std"])
-    # each run's bootstrap bounds, averaged over runs (NaN in a table written before intervals)
-    bounds = (
-        ok.reindex(columns=["method", "env", *INTERVAL_NAMES]).groupby(["method", "env"], sort=False).mean()
-    )
+    # each run's bootstrap bounds, averaged over runs (NaN where the runs have none)
+    bounds = ok[["method", "env", *INTERVAL_NAMES]].groupby(["method", "env"], sort=False).mean()
     envs = list(dict.fromkeys(ok["env"]))
     test_env = sorted(envs)[-1]
     note = f"Held-out hospital: {test_env}; mean ± std over runs."
