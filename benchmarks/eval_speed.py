@@ -21,9 +21,9 @@ from pathlib import Path
 
 
 def _measure(policy_dir: Path, episodes: int) -> dict:
-    from icil.evaluate import evaluate_policy
-    from icil.policy import Policy
-    from icil.suites import get_suite
+    from icil.evaluation.control import evaluate_policy
+    from icil.policy.trained import Policy
+    from icil.suites.control import get_suite
 
     policy = Policy.load(policy_dir)
     started, cpu = time.perf_counter(), time.process_time()
@@ -39,12 +39,12 @@ def _measure(policy_dir: Path, episodes: int) -> dict:
 
 
 def _train_policy(directory: Path) -> None:
-    from icil.algorithms import build_method
-    from icil.algorithms.method import DataSpec
-    from icil.algorithms.training import fit
-    from icil.collect import collect
-    from icil.policy import Policy
-    from icil.suites import get_suite
+    from icil.engine.training import fit
+    from icil.methods import build_method
+    from icil.methods.method import DataSpec
+    from icil.policy.trained import Policy
+    from icil.suites.collect import collect
+    from icil.suites.control import get_suite
 
     suite = get_suite("lunarlander")
     datasets = [collect(suite, n_traj=10, seed=seed) for seed in range(10)]

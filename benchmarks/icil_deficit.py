@@ -23,16 +23,20 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
+from icil.engine.training import fit
+from icil.envs.rollout import record_episodes
 from icil.envs.spurious import SpuriousFeatures
-from icil.evaluate import evaluate_policy
+from icil.evaluation.control import evaluate_policy
 from icil.experiments.suites import demonstrations
 from icil.experts import load_expert
 from icil.io import atomic_write, resolve_inside, write_csv
-from icil.policy import Policy, from_fit
-from icil.rollout import record_episodes
-from icil.suites import get_suite
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import Policy, from_fit
+from icil.runtime.backend import use_all_cores
+from icil.suites.control import get_suite
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 VARIANTS: dict[str, tuple[str, dict]] = {
     "bc": ("bc", {}),

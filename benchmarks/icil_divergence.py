@@ -46,15 +46,19 @@ import numpy as np
 import optax
 import pandas as pd
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.batching import sample_batch, stack_runs
-from icil.algorithms.icil import DYNAMICS_NETS, ICIL, apply_per_env, normalize_representation
-from icil.algorithms.method import DataSpec
-from icil.data import Transitions
+from icil.data.transitions import Transitions
+from icil.engine.batching import sample_batch, stack_runs
+from icil.engine.training import fit
 from icil.experiments.holdout import action_scores, split_holdout
 from icil.experiments.suites import control_suite, demonstrations
 from icil.io import atomic_write
-from icil.policy import Policy
+from icil.methods import build_method
+from icil.methods.icil import DYNAMICS_NETS, ICIL, apply_per_env, normalize_representation
+from icil.methods.method import DataSpec
+from icil.policy.trained import Policy
+from icil.runtime.backend import use_all_cores
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "raw": {},

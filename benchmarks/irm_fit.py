@@ -24,8 +24,11 @@ import numpy as np
 import pandas as pd
 
 import icil
-from icil.dataset_store import Dataset
+from icil.data.store import Dataset
 from icil.io import atomic_write
+from icil.runtime.backend import use_all_cores
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 VARIANT = {"n_spurious": 8, "copied": list(range(8)), "noise_std": 0.03}
 """results/calibration/lunarlander/choice.json's variant."""

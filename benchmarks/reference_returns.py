@@ -5,7 +5,7 @@
         [--episodes 1000] [--atari-episodes 100]
 
 Prints one JSON line per task and writes benchmarks/reference_returns.json; the numbers are the
-constants in src/icil/suites.py (TASKS) and src/icil/pixel_suite.py, which the normalized scores use.
+constants in src/icil/suites/control.py (TASKS) and src/icil/suites/pixels.py, which the normalized scores use.
 """
 
 from __future__ import annotations
@@ -17,11 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
+from icil.envs.rollout import random_policy, run_episodes
 from icil.errors import IcilError
 from icil.experts import load_expert
 from icil.experts.atari import ATARI_TASKS, load_atari_expert, run_atari_episodes
-from icil.rollout import random_policy, run_episodes
-from icil.suites import TASKS
+from icil.runtime.backend import use_all_cores
+from icil.suites.control import TASKS
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 
 def atari_references(task: str, episodes: int) -> dict:

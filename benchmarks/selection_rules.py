@@ -31,6 +31,9 @@ import numpy as np
 import pandas as pd
 
 from icil.io import atomic_write, resolve_inside, write_csv
+from icil.runtime.backend import use_all_cores
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 SEARCH_COLUMNS = {
     "method",

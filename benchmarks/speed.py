@@ -3,7 +3,7 @@
     python benchmarks/speed.py --method icil --seeds 10 [--steps 10000] [--set rep_size=32 ...]
     python benchmarks/speed.py --method icil --seeds 3 --steps 30 --chunk 10 --data beamrider --n-traj 2
 
-Trains ``--seeds`` runs as one program with ``icil.algorithms.fit`` on synthetic CartPole-shaped
+Trains ``--seeds`` runs as one program with ``icil.methods.fit`` on synthetic CartPole-shaped
 demonstrations (8-dim observations: 4 state variables, 3 spurious copies scaled by the environment
 factor, 1 environment id; 2 actions; 2 training environments; ~2000 transitions, the size of the
 official 10-trajectory buffers), or on real demonstrations with ``--data cartpole`` (needs the
@@ -39,7 +39,7 @@ The last line printed is one JSON object:
     host                           the CPU model, cores and vector extensions (benchmarks/machine.py):
                                    rates from hosts with another identity are not comparable
 
-With ``--compile-cache`` the fit uses icil's persistent compilation cache (``icil.compile_cache``;
+With ``--compile-cache`` the fit uses icil's persistent compilation cache (``icil.runtime.compile_cache``;
 ``ICIL_CACHE_DIR``): run it twice to time a warm cache. Without it, nothing is cached between runs.
 """
 
@@ -56,18 +56,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from icil.algorithms import DataSpec, Method, build_method, fit
-from icil.algorithms.batching import RUNS_PER_PROGRAM, run_devices, stack_runs
-from icil.algorithms.programs import (
+from icil.data.transitions import Transitions
+from icil.engine.batching import RUNS_PER_PROGRAM, run_devices, stack_runs
+from icil.engine.programs import (
     chunk_lengths,
     chunk_programs,
     flops_per_update,
     group_shapes,
     start_program,
 )
-from icil.compile_cache import enable_compilation_cache
-from icil.data import Transitions
+from icil.engine.training import fit
+from icil.methods import DataSpec, Method, build_method
+from icil.runtime.backend import use_all_cores
+from icil.runtime.compile_cache import enable_compilation_cache
 from machine import identity
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 
 def synthetic_cartpole(n: int = 2000, seed: int = 0) -> Transitions:
@@ -100,8 +104,8 @@ def synthetic_cartpole(n: int = 2000, seed: int = 0) -> Transitions:
 
 
 def real_cartpole(n_traj: int, seed: int) -> Transitions:
-    from icil.collect import collect
-    from icil.suites import get_suite
+    from icil.suites.collect import collect
+    from icil.suites.control import get_suite
 
     return collect(get_suite("cartpole"), n_traj, seed)
 
@@ -109,7 +113,7 @@ def real_cartpole(n_traj: int, seed: int) -> Transitions:
 def real_beamrider(n_traj: int, seed: int, max_steps: int) -> Any:
     """Frame demonstrations of the shipped BeamRider expert, games cut at ``max_steps``."""
     from icil.experiments.suites import frame_demonstrations
-    from icil.pixel_suite import PixelSuite
+    from icil.suites.pixels import PixelSuite
 
     return frame_demonstrations(PixelSuite("beamrider", max_steps=max_steps), n_traj, seed)
 

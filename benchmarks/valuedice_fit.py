@@ -34,12 +34,16 @@ import numpy as np
 import pandas as pd
 
 import icil  # noqa: F401  (before jax: sets the host's device count)
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.evaluate import evaluate_policy
+from icil.engine.training import fit
+from icil.evaluation.control import evaluate_policy
 from icil.experiments.suites import demonstrations
-from icil.policy import from_fit
-from icil.suites import get_suite
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import from_fit
+from icil.runtime.backend import use_all_cores
+from icil.suites.control import get_suite
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 NORM = {"normalize_states": True}
 CONFIGS: dict[str, tuple[str, dict]] = {
@@ -104,7 +108,7 @@ def diagnose(name: str, runs: int, suite_name: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from icil.algorithms.valuedice import normalize
+    from icil.methods.valuedice import normalize
 
     method_name, config = CONFIGS[name]
     suite = get_suite(suite_name)

@@ -308,7 +308,7 @@ def _first_paragraph(text: str | None) -> str:
 
 def method_options(name: str) -> str:
     """The config fields of method ``name``: default, type and the config class that declares it."""
-    from icil.algorithms import get_method
+    from icil.methods import get_method
 
     config_class = get_method(name).Config
     defaults = config_class()

@@ -12,7 +12,7 @@ if not os.environ.get("ICIL_TEST_XLA_FULL"):
     _CHEAP = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_CHEAP}".strip()
 
-# No persistent compilation cache (icil.compile_cache): the suite writes nothing into the user's
+# No persistent compilation cache (icil.runtime.compile_cache): the suite writes nothing into the user's
 # ~/.cache, and no test's compile work depends on what an earlier test or run left there. The CLI
 # the tests run (in-process and in processes of its own) and the workers it starts read this.
 # tests/test_compile_cache.py turns the cache on in temporary directories of its own.
@@ -20,9 +20,12 @@ os.environ["ICIL_CACHE_DIR"] = "off"
 
 import pytest
 
-from icil.collect import collect
-from icil.data import Transitions
-from icil.suites import get_suite
+from icil.data.transitions import Transitions
+from icil.runtime.backend import use_all_cores
+from icil.suites.collect import collect
+from icil.suites.control import get_suite
+
+use_all_cores()  # one XLA CPU device per core, before JAX starts
 
 
 @pytest.fixture(scope="session")

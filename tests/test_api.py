@@ -20,10 +20,10 @@ import icil
 from grids import tiny_grid_toml
 from icil import api
 from icil.cli import main
-from icil.dataset_store import load_dataset
+from icil.data.store import load_dataset
 from icil.errors import IcilError
-from icil.policy import Policy
-from icil.suites import get_suite
+from icil.policy.trained import Policy
+from icil.suites.control import get_suite
 
 README = Path(__file__).parent.parent / "README.md"
 TIMING = ["wall_s", "train_s", "eval_s", "code_version"]
@@ -97,18 +97,6 @@ def test_import_icil_loads_no_jax_until_a_function_is_used():
     assert done.stdout.strip() == "['collect', 'evaluate', 'predict', 'reproduce', 'train']"
     with pytest.raises(AttributeError, match="no attribute 'fit'"):
         icil.fit  # noqa: B018
-
-
-def test_the_functions_are_not_hidden_by_the_modules_of_their_names():
-    """``icil/collect.py``, ``evaluate.py`` and ``predict.py`` are loaded here (by the fixtures and
-    by ``icil.api``); ``icil.collect`` is the function all the same."""
-    import icil.collect
-    import icil.evaluate
-    import icil.predict
-    from icil.evaluate import evaluate_policy
-
-    assert (icil.collect, icil.evaluate, icil.predict) == (api.collect, api.evaluate, api.predict)
-    assert sys.modules["icil.evaluate"].evaluate_policy is evaluate_policy
 
 
 # --------------------------------------------------------------------------- collect

@@ -1,9 +1,10 @@
 """The layers of ``src/icil``: no import cycle among its modules and no module importing a layer above
 its own. Every import counts: at module level, inside functions, and those for type checking only.
 
-Layers, lowest first: the library (data, suites, environments, methods, engine, policy, evaluation,
-experts), ``icil.experiments``, the API (``icil.api`` and the package ``icil``, which exports it),
-the CLI (``icil.cli``). A module imports its own layer or those below.
+Layers, lowest first, one per package: the base modules (``errors``, ``io``, ``version``), the runtime
+(CPU backend, compilation cache, worker processes), data, environments, experts, suites, methods,
+engine, policy, evaluation, Minari import and export, experiments, the API (``icil.api`` and the
+package ``icil``, which exports it) and the CLI. A module imports its own layer or those below.
 """
 
 from __future__ import annotations
@@ -14,7 +15,23 @@ from collections import deque
 from pathlib import Path
 
 SRC = Path(__file__).parents[1] / "src"
-LAYERS = ("library", "experiments", "api", "cli")
+LAYERS = (
+    "base",
+    "runtime",
+    "data",
+    "envs",
+    "experts",
+    "suites",
+    "methods",
+    "engine",
+    "policy",
+    "evaluation",
+    "minari_io",
+    "experiments",
+    "api",
+    "cli",
+)
+BASE_MODULES = ("icil.errors", "icil.io", "icil.version")
 
 
 def module_paths() -> dict[str, Path]:
@@ -84,10 +101,13 @@ def described(cycle: list[str]) -> str:
 
 
 def layer(module: str) -> str:
-    for prefix, name in (("icil.cli", "cli"), ("icil.api", "api"), ("icil.experiments", "experiments")):
-        if module == prefix or module.startswith(prefix + "."):
-            return name
-    return "api" if module == "icil" else "library"
+    if module == "icil":
+        return "api"
+    if module in BASE_MODULES:
+        return "base"
+    package = module.split(".")[1]
+    assert package in LAYERS, f"{module}: a package of no layer (add it to LAYERS)"
+    return package
 
 
 def test_the_graph_counts_imports_inside_functions_relative_and_for_type_checking():

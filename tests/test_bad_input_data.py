@@ -23,14 +23,15 @@ from flax import serialization
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.data import Transitions
-from icil.dataset_store import load_dataset, save_dataset
+from icil.data.store import load_dataset, save_dataset
+from icil.data.tabular.from_table import transitions_from_table
+from icil.data.transitions import Transitions
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.policy import Policy, from_fit
-from icil.suites import get_suite
-from icil.tabular.from_table import transitions_from_table
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import Policy, from_fit
+from icil.suites.control import get_suite
 from in_process import run_icil, run_icil_process
 
 TABLE_OPTIONS = {"covariates": ["x1", "x2"], "current_covariates": ["s"], "history": 2, "test_site": "C"}

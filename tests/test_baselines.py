@@ -9,13 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from icil.algorithms import METHODS, build_method, fit, get_method, irm
-from icil.algorithms.edm import EDM, EDMConfig, edm_env_risks, sgld_negatives
-from icil.algorithms.energy import langevin_chain
-from icil.algorithms.gumbel import straight_through_gumbel_softmax
-from icil.algorithms.method import Batch, DataSpec
-from icil.algorithms.rcal import RCALConfig, implied_reward, rcal_env_risks, rcal_loss
-from icil.algorithms.valuedice import (
+from icil.data.transitions import Transitions
+from icil.engine.training import fit
+from icil.errors import IcilError
+from icil.methods import METHODS, build_method, get_method, irm
+from icil.methods.edm import EDM, EDMConfig, edm_env_risks, sgld_negatives
+from icil.methods.energy import langevin_chain
+from icil.methods.gumbel import straight_through_gumbel_softmax
+from icil.methods.method import Batch, DataSpec
+from icil.methods.rcal import RCALConfig, implied_reward, rcal_env_risks, rcal_loss
+from icil.methods.valuedice import (
     ObsMoments,
     ValueDICE,
     ValueDICEConfig,
@@ -23,11 +26,9 @@ from icil.algorithms.valuedice import (
     official_nonlinear_surrogate,
     orthogonal_regularization,
 )
-from icil.collect import collect
-from icil.data import Transitions
-from icil.errors import IcilError
-from icil.policy import Policy, from_fit
-from icil.suites import get_suite
+from icil.policy.trained import Policy, from_fit
+from icil.suites.collect import collect
+from icil.suites.control import get_suite
 
 BASELINES = ["bc", "bc-irm", "rcal", "rcal-irm", "edm", "edm-irm", "valuedice", "valuedice-irm"]
 INVARIANCE_BASELINES = ["bc-vrex", "bc-groupdro", "bc-coral"]  # tests/test_invariance_baselines.py

@@ -12,7 +12,6 @@ import pandas as pd
 import pytest
 
 from grids import tiny_grid_toml
-from icil.collect import collect
 from icil.errors import IcilError
 from icil.experiments import control_calibration as cc
 from icil.experiments.calibration import choice_reader
@@ -22,7 +21,8 @@ from icil.experiments.runner import run_grid
 from icil.experiments.selection import search_cell
 from icil.experiments.suites import ControlExperiment, demonstrations
 from icil.experiments.variant_rule import Variant
-from icil.suites import ControlSuite, TestLaw, get_suite, suite_from_json
+from icil.suites.collect import collect
+from icil.suites.control import ControlSuite, TestLaw, get_suite, suite_from_json
 
 LAWS = (
     {"name": "inside", "uniform": [1.0, 2.0]},

@@ -9,9 +9,10 @@ import jax
 import numpy as np
 import pytest
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.checkpoint import ARRAYS_FILE, PROGRESS_FILE, TrainingCheckpoint
-from icil.algorithms.method import DataSpec
+from icil.engine.checkpoint import ARRAYS_FILE, PROGRESS_FILE, TrainingCheckpoint
+from icil.engine.training import fit
+from icil.methods import build_method
+from icil.methods.method import DataSpec
 
 STEPS, CHUNK = 90, 30
 SEEDS = list(range(7))  # two programs of five runs, the second padded: each group is saved and restored

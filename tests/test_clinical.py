@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from icil.dataset_store import load_dataset, save_dataset
-from icil.envs.clinical import clinical_suite_from_json, get_clinical_suite
+from icil.data.store import load_dataset, save_dataset
 from icil.envs.sepsis_mdp import COVARIATE_NAMES, N_COVARIATES, load_sepsis_mdp, vasopressor_given
 from icil.errors import IcilError
+from icil.suites.clinical import clinical_suite_from_json, get_clinical_suite
 
 FIELDS = ("obs", "actions", "next_obs", "terminated", "env_ids", "episode_ids", "timesteps")
 N_PATIENTS = 50
@@ -133,7 +133,7 @@ def test_vasopressor_base_rate_near_14_percent():
 
 
 def test_clinician_probabilities_are_informative(cohorts):
-    from icil.metrics import action_matching
+    from icil.evaluation.metrics import action_matching
 
     scores = action_matching(cohorts.test.actions, cohorts.test_probabilities)
     assert scores["auc"] > 0.7 and scores["acc"] > 0.8

@@ -1,4 +1,4 @@
-"""The persistent compilation cache (icil.compile_cache) and the engine's compile work (fewer,
+"""The persistent compilation cache (icil.runtime.compile_cache) and the engine's compile work (fewer,
 earlier programs): a second identical ``icil train`` loads its programs instead of compiling them,
 with bitwise the same numbers; a changed config compiles new ones; the off switch writes nothing.
 
@@ -20,12 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from icil import compile_cache
-from icil.algorithms import batching, build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.algorithms.programs import CompileAhead, start_program
-from icil.compile_cache import CACHE_DIR_VARIABLE, enable_compilation_cache
+from icil.engine import batching
+from icil.engine.programs import CompileAhead, start_program
+from icil.engine.training import fit
 from icil.errors import IcilError
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.runtime import compile_cache
+from icil.runtime.compile_cache import CACHE_DIR_VARIABLE, enable_compilation_cache
 from in_process import run_icil
 
 
@@ -197,7 +199,7 @@ def test_workers_follow_the_parents_choice_and_jax_reads_it_as_it_loads(tmp_path
     parent's choice in the environment, and jax, loading after, the directory."""
     directory = enable_compilation_cache(tmp_path / "cache")
     child = (
-        "from icil.compile_cache import enable_compilation_cache, active_cache_directory\n"
+        "from icil.runtime.compile_cache import enable_compilation_cache, active_cache_directory\n"
         "print(enable_compilation_cache())\n"
         "import jax\n"
         "print(active_cache_directory())\n"

@@ -3,9 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from icil.data import Transitions
-from icil.dataset_manifest import SCHEMA_VERSION
-from icil.dataset_store import load_dataset, save_dataset
+from icil.data.manifest import SCHEMA_VERSION
+from icil.data.store import load_dataset, save_dataset
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
 
 

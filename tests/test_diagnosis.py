@@ -14,7 +14,7 @@ from icil.experiments.diagnosis import (
     spurious_damage,
     verdicts,
 )
-from icil.suites import get_suite, suite_from_json
+from icil.suites.control import get_suite, suite_from_json
 
 
 def test_eigenvector_test_factors_are_the_official_codes_with_the_paper_identifier():

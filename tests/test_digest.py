@@ -1,6 +1,6 @@
 """Digests that pin the numbers: the same seed gives bit-identical trained parameters and scores.
 
-Every method of the registry (``icil.algorithms.METHODS``) trains one small cell on real CartPole
+Every method of the registry (``icil.methods.METHODS``) trains one small cell on real CartPole
 demonstrations (two expert trajectories per training environment, the shipped expert's) through
 the public path ``icil.train``, with its default config except for a few dozen updates (and a few
 energy-model updates, ICIL's ``ebm_steps``). Beside them: the control suites' reference rows
@@ -53,12 +53,12 @@ import numpy as np
 import pytest
 
 import icil
-from icil.algorithms import METHODS
-from icil.dataset_store import Dataset
-from icil.suites import get_suite
+from icil.data.store import Dataset
+from icil.methods import METHODS
+from icil.suites.control import get_suite
 
 if TYPE_CHECKING:
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
 DIGESTS = Path(__file__).parent / "data" / "digests.json"
 UPDATE = os.environ.get("ICIL_UPDATE_DIGESTS", "") not in ("", "0")
@@ -143,8 +143,8 @@ def random_act(stacks: np.ndarray) -> np.ndarray:
 def frame_data():
     """BeamRider games (84x84 grey, 4-frame stacks) through the +-10 degree training cameras."""
     pytest.importorskip("ale_py")
-    from icil.collect_frames import collect_frame_demonstrations
     from icil.envs.rotated import AtariSettings
+    from icil.suites.collect_frames import collect_frame_demonstrations
 
     cameras = {"train0": 10.0, "train1": -10.0}
 
@@ -160,7 +160,7 @@ def frame_data():
 def clinical_data():
     """Small icu-hospitals cohorts: two training hospitals and the held-out one."""
     pytest.importorskip("icu_sepsis")
-    from icil.envs.clinical import get_clinical_suite
+    from icil.suites.clinical import get_clinical_suite
 
     return get_clinical_suite(n_patients=30).cohorts(seed=0)
 

@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from icil.algorithms import METHODS, build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.data import Transitions
-from icil.policy import from_fit
+from icil.data.transitions import Transitions
+from icil.engine.training import fit
+from icil.methods import METHODS, build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import from_fit
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
@@ -75,12 +76,12 @@ def _walkthrough_method(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> tupl
     Returns the method's name and the file's source.
     """
     page = ADDING_A_METHOD.read_text(encoding="utf-8")
-    source = code_block(page, "# src/icil/algorithms/bc_l2.py")
-    registry = code_block(page, "# src/icil/algorithms/__init__.py, in METHODS")
+    source = code_block(page, "# src/icil/methods/bc_l2.py")
+    registry = code_block(page, "# src/icil/methods/__init__.py, in METHODS")
     match = re.fullmatch(r'\s*"([a-z0-9-]+)": "([\w.]+):(\w+)",\s*', registry)
     assert match, f"the registry block is not one METHODS entry: {registry!r}"
     name, module_name, class_name = match.groups()
-    assert module_name == "icil.algorithms.bc_l2", "the registry line names another module than the file"
+    assert module_name == "icil.methods.bc_l2", "the registry line names another module than the file"
     path = tmp_path / "bc_l2.py"
     path.write_text(source, encoding="utf-8")
     spec = importlib.util.spec_from_file_location(module_name, path)
@@ -112,8 +113,8 @@ def test_adding_a_method_walkthrough_trains(monkeypatch, tmp_path, cartpole_data
 
 def test_the_walkthrough_file_passes_the_projects_lint(monkeypatch, tmp_path):
     _, source = _walkthrough_method(monkeypatch, tmp_path)
-    # as if it were src/icil/algorithms/bc_l2.py, so ruff reads the project's settings
-    as_if = str(ROOT / "src" / "icil" / "algorithms" / "bc_l2.py")
+    # as if it were src/icil/methods/bc_l2.py, so ruff reads the project's settings
+    as_if = str(ROOT / "src" / "icil" / "methods" / "bc_l2.py")
     for command in (["check"], ["format", "--check"]):
         done = subprocess.run(
             [sys.executable, "-m", "ruff", *command, "--stdin-filename", as_if, "-"],

@@ -8,10 +8,10 @@ import numpy as np
 import optax
 import pytest
 
-from icil.algorithms import energy as ebm
-from icil.algorithms import mine
-from icil.algorithms.gumbel import straight_through_gumbel_softmax
-from icil.algorithms.train_state import clip_grad_norm
+from icil.methods import energy as ebm
+from icil.methods import mine
+from icil.methods.gumbel import straight_through_gumbel_softmax
+from icil.methods.train_state import clip_grad_norm
 
 
 def quadratic(x: jax.Array) -> jax.Array:

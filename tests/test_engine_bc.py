@@ -2,12 +2,13 @@ import jax
 import numpy as np
 import pytest
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.batching import sample_batch, stack_runs
-from icil.algorithms.method import DataSpec
-from icil.data import Transitions
+from icil.data.transitions import Transitions
+from icil.engine.batching import sample_batch, stack_runs
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.policy import Policy, from_fit
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import Policy, from_fit
 
 
 def separable(n=1000, seed=0, n_envs=2):

@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
+from icil.engine.training import fit
 from icil.errors import IcilError
+from icil.evaluation.metrics import INTERVAL_NAMES, action_matching
 from icil.experiments import table2
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import ALL_COLUMNS
@@ -21,10 +21,11 @@ from icil.experiments.suites import (
     experiment_suite,
     suite_kind,
 )
-from icil.metrics import INTERVAL_NAMES, action_matching
-from icil.pixel_suite import PIXEL_TASKS
-from icil.policy import from_fit
-from icil.suites import TASKS
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import from_fit
+from icil.suites.control import TASKS
+from icil.suites.pixels import PIXEL_TASKS
 
 
 def cell_of(experiment: str, method: str, **changes):

@@ -12,16 +12,16 @@ import pytest
 
 pytest.importorskip("ale_py")
 
-from icil.algorithms import METHODS, build_method
-from icil.algorithms.batching import sample_batch, stack_runs
-from icil.algorithms.bc import BC
-from icil.algorithms.method import DataSpec
-from icil.algorithms.training import fit
-from icil.collect_frames import collect_frame_demonstrations
+from icil.data.frames import FrameTransitions, load_frame_dataset, save_frame_dataset
+from icil.engine.batching import sample_batch, stack_runs
+from icil.engine.training import fit
 from icil.envs.rotated import AtariSettings
 from icil.errors import IcilError
-from icil.frame_data import FrameTransitions, load_frame_dataset, save_frame_dataset
-from icil.policy import Policy, from_fit
+from icil.methods import METHODS, build_method
+from icil.methods.bc import BC
+from icil.methods.method import DataSpec
+from icil.policy.trained import Policy, from_fit
+from icil.suites.collect_frames import collect_frame_demonstrations
 
 CAMERAS = {"train0": 10.0, "train1": -10.0}
 
@@ -209,7 +209,7 @@ def test_valuedice_on_frames_takes_a_few_updates(demos, name):
 
 
 def test_the_gradient_penalty_on_frames_is_the_one_on_the_flattened_inputs():
-    from icil.algorithms.valuedice import gradient_penalty
+    from icil.methods.valuedice import gradient_penalty
 
     rng = np.random.default_rng(0)
     pixels, actions = rng.random((6, 4, 84, 84), np.float32), rng.random((6, 9), np.float32)
@@ -226,7 +226,7 @@ def test_the_gradient_penalty_on_frames_is_the_one_on_the_flattened_inputs():
 
 
 def test_patch_transposed_conv_is_the_transposed_convolution():
-    from icil.algorithms.nets import PatchTransposedConv
+    from icil.methods.nets import PatchTransposedConv
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(2, 3, 4, 5)).astype(np.float32)
@@ -244,7 +244,7 @@ def test_patch_transposed_conv_is_the_transposed_convolution():
 
 
 def test_icil_initialises_convolutions_with_flax_lecun_normal(demos):
-    from icil.algorithms.icil import init_dense_params
+    from icil.methods.icil import init_dense_params
 
     icil = build_method("icil", DataSpec.of(demos), {"ebm_buffer_size": 16})
     templates = icil.param_templates()["nets"]
@@ -315,7 +315,7 @@ def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp
     from icil.experiments.grid import load_grid
     from icil.experiments.known import check_known
     from icil.experiments.runner import run_grid
-    from icil.pixel_suite import PIXEL_TASKS
+    from icil.suites.pixels import PIXEL_TASKS
 
     grid_file = tmp_path / "grid.toml"
     grid_file.write_text(BEAMRIDER_GRID)
@@ -346,7 +346,7 @@ def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp
 
 
 def test_returns_are_normalized_only_by_the_reference_of_the_same_weights():
-    from icil.pixel_suite import PIXEL_TASKS, PixelSuite
+    from icil.suites.pixels import PIXEL_TASKS, PixelSuite
 
     task = PIXEL_TASKS["beamrider"]
     suite = PixelSuite("beamrider")
@@ -377,7 +377,7 @@ def test_collect_cuts_a_pixel_suites_games_at_its_max_steps_as_a_grid_does(tmp_p
     from icil.experiments.suites import frame_demonstrations
     from icil.experts import atari
     from icil.experts.atari import CNNShape, init_params, save_atari_expert
-    from icil.pixel_suite import PixelSuite
+    from icil.suites.pixels import PixelSuite
 
     shape = CNNShape(filters=(4, 8, 8), hidden=16)
     save_atari_expert(tmp_path / "beamrider", "beamrider", shape, init_params(shape, jax.random.key(0)), {})
@@ -398,8 +398,8 @@ def test_collect_cuts_a_pixel_suites_games_at_its_max_steps_as_a_grid_does(tmp_p
 def test_a_stopped_frame_evaluation_reads_back_its_finished_rows(demos, tmp_path, monkeypatch):
     """Games on pixels take up to an hour per run here: each finished (run, camera) row is kept,
     and read back only for the same parameters and games."""
-    from icil import evaluate_frames
-    from icil.pixel_suite import PixelSuite
+    from icil.evaluation import frames as evaluate_frames
+    from icil.suites.pixels import PixelSuite
 
     suite = PixelSuite("beamrider", max_steps=20)
     bc = build_method("bc", DataSpec.of(demos), {"steps": 2, "batch_size": 16})

@@ -10,13 +10,14 @@ import pandas as pd
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.envs.registration import _TASK_IDS, ENV_IDS
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.evaluate import evaluate_act, evaluate_policy
-from icil.policy import from_fit
-from icil.suites import TASKS, get_suite
+from icil.evaluation.control import evaluate_act, evaluate_policy
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import from_fit
+from icil.suites.control import TASKS, get_suite
+from icil.suites.registration import _TASK_IDS, ENV_IDS
 
 # check_env's notes that do not apply: the wrapper *is* the environment (its unwrapped one is the
 # raw task), and the spaces are unbounded like the raw tasks' own (CartPole's too).

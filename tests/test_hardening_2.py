@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 
 from grids import tiny_grid_toml
-from icil.dataset_store import load_dataset, save_dataset
+from icil.data.store import load_dataset, save_dataset
 from icil.errors import LOG_DIR_VARIABLE, IcilError, user_message
 from icil.experiments import runner
 from icil.experiments.figures import report_directory
@@ -26,7 +26,7 @@ from icil.experiments.runner import cell_columns, run_grid
 from icil.experiments.sweep_files import ERRORS_LOG
 from icil.experiments.sweep_state import sweep_plan, table_path
 from icil.io import staged_output
-from icil.suites import get_suite
+from icil.suites.control import get_suite
 from in_process import run_icil
 from test_bad_input_cli import OK_ROW, table
 from test_bad_input_data import TABLE_OPTIONS, stays_table
@@ -161,7 +161,7 @@ def test_duplicate_column_names_in_a_csv_header_are_refused(tmp_path, capsys):
 
 def test_a_datetime_hour_column_still_orders_the_rows(tmp_path):
     """Timestamps order the hours as numbers do; only values (covariates, actions) must be numbers."""
-    from icil.tabular.from_table import transitions_from_table
+    from icil.data.tabular.from_table import transitions_from_table
 
     frame = stays_table()
     dated = frame.assign(hour=pd.Timestamp("2021-01-01") + pd.to_timedelta(frame["hour"], unit="h"))
@@ -222,10 +222,10 @@ def test_a_stride_that_leaves_no_rows_writes_nothing_and_the_rerun_says_the_same
 
 def test_a_table_split_failing_half_way_leaves_nothing(tmp_path, capsys, monkeypatch):
     """The training sites are saved, the test site fails: neither is left, nor the --out folder."""
-    import icil.dataset_store
+    import icil.data.store
 
     saved = []
-    original = icil.dataset_store.save_dataset
+    original = icil.data.store.save_dataset
 
     def second_fails(path, transitions, manifest):
         saved.append(path)
@@ -233,7 +233,7 @@ def test_a_table_split_failing_half_way_leaves_nothing(tmp_path, capsys, monkeyp
             raise OSError(28, "No space left on device", str(path))
         return original(path, transitions, manifest)
 
-    monkeypatch.setattr(icil.dataset_store, "save_dataset", second_fails)
+    monkeypatch.setattr(icil.data.store, "save_dataset", second_fails)
     stays_table().to_csv(tmp_path / "t.csv", index=False)
     out = tmp_path / "deep" / "out"
     argv = ["collect", "--from-table", tmp_path / "t.csv", *TABLE_ARGS, "--test-site", "C", "--out", out]

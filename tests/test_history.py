@@ -17,16 +17,17 @@ import pytest
 from typer.testing import CliRunner
 
 from grids import tiny_grid_toml
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
 from icil.cli import app
-from icil.collect import collect_to_dir
-from icil.dataset_store import load_dataset
+from icil.data.store import load_dataset
+from icil.engine.training import fit
 from icil.errors import IcilError
 from icil.experiments.curves import CurveRecorder, history_frame
 from icil.experiments.figures import report_directory
 from icil.experiments.grid import load_grid
 from icil.experiments.runner import run_grid
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.suites.collect import collect_to_dir
 
 STEPS = 1000  # two chunks of `icil train` (500 updates each)
 BC_COLUMNS = ["phase", "step", "run", "seed", "accuracy", "loss"]
@@ -71,8 +72,8 @@ def test_icil_train_with_a_holdout_scores_it_per_chunk(dataset, tmp_path):
 
 
 def test_a_stopped_icil_train_resumes_from_its_checkpoint_to_the_same_policy(dataset, tmp_path):
-    from icil.algorithms.checkpoint import TrainingCheckpoint
-    from icil.policy import Policy
+    from icil.engine.checkpoint import TrainingCheckpoint
+    from icil.policy.trained import Policy
 
     whole = train(dataset, tmp_path / "whole")
     data = load_dataset(dataset).transitions

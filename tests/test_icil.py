@@ -10,13 +10,14 @@ import numpy as np
 import optax
 import pytest
 
-from icil.algorithms import METHODS, DataSpec, build_method, fit, get_method
-from icil.algorithms.checkpoint import TrainingCheckpoint
-from icil.algorithms.icil import ICIL, ICILConfig, _compiled_init, apply_per_env
-from icil.algorithms.method import Batch
-from icil.data import Transitions
+from icil.data.transitions import Transitions
+from icil.engine.checkpoint import TrainingCheckpoint
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.policy import Policy, from_fit
+from icil.methods import METHODS, DataSpec, build_method, get_method
+from icil.methods.icil import ICIL, ICILConfig, _compiled_init, apply_per_env
+from icil.methods.method import Batch
+from icil.policy.trained import Policy, from_fit
 
 GROUPS = ("phi", "mu", "g_s", "g_eta", "psi", "c_s", "T", "pi")
 
@@ -304,7 +305,7 @@ def test_initialisation_matches_flax_dense_defaults(data) -> None:
 
 
 def test_config_validation_and_registry() -> None:
-    assert METHODS["icil"] == "icil.algorithms.icil:ICIL" and get_method("icil") is ICIL
+    assert METHODS["icil"] == "icil.methods.icil:ICIL" and get_method("icil") is ICIL
     with pytest.raises(IcilError, match="quirks"):
         ICILConfig(quirks="pytorch")
     with pytest.raises(IcilError, match="rep_size"):
@@ -393,7 +394,7 @@ def test_compiled_init_programs_are_shared_and_bounded(data) -> None:
 
 
 def test_standardized_dynamics_loss_weighs_each_dimension_by_its_batch_variance() -> None:
-    from icil.algorithms.icil import MIN_DYN_VARIANCE, dynamics_loss
+    from icil.methods.icil import MIN_DYN_VARIANCE, dynamics_loss
 
     rng = np.random.default_rng(0)
     next_obs = rng.normal(size=(64, 3)) * np.array([1.0, 10.0, 1e-4])  # a wide and a near-constant column

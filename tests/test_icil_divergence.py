@@ -14,19 +14,19 @@ import numpy as np
 import optax
 import pytest
 
-from icil.algorithms import build_method
-from icil.algorithms.batching import sample_batch, stack_runs
-from icil.algorithms.icil import (
+from icil.engine.batching import sample_batch, stack_runs
+from icil.errors import IcilError
+from icil.experiments.calibration import choice_reader
+from icil.experiments.grid import load_grid
+from icil.methods import build_method
+from icil.methods.icil import (
     DYNAMICS_NETS,
     ICILConfig,
     apply_per_env,
     network_optimizer,
     normalize_representation,
 )
-from icil.algorithms.method import DataSpec
-from icil.errors import IcilError
-from icil.experiments.calibration import choice_reader
-from icil.experiments.grid import load_grid
+from icil.methods.method import DataSpec
 
 # Config 2 of the committed figure3-selected CartPole search (results/figure3-selected/cartpole/
 # configs.json), one of the two configs selected most often, whose L_dyn ended at 0.46 to 2890.

@@ -2,11 +2,12 @@
 
 import numpy as np
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.collect import collect
-from icil.evaluate import action_match_table, evaluate_policy
-from icil.policy import Policy, from_fit
+from icil.engine.training import fit
+from icil.evaluation.control import action_match_table, evaluate_policy
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import Policy, from_fit
+from icil.suites.collect import collect
 from in_process import run_icil, run_icil_process
 
 
@@ -33,7 +34,7 @@ def test_nested_datasets(cartpole_suite, cartpole_data):
 
 
 def test_official_stride_buffer(cartpole_data):
-    from icil.suites import get_suite
+    from icil.suites.control import get_suite
 
     data = collect(get_suite("cartpole", protocol="official"), n_traj=1, seed=0)
     assert data.env_counts().tolist() == [99, 99]  # range(500 - 5 - 1) every 5th step

@@ -12,18 +12,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from icil.algorithms import METHODS, build_method, fit, get_method, irm
-from icil.algorithms.bc import BC
-from icil.algorithms.coral import CORAL, coral_penalty, env_feature_moments
-from icil.algorithms.groupdro import GroupDRO, groupdro_weights, uniform_weights
-from icil.algorithms.method import Batch, DataSpec
-from icil.algorithms.train_state import ImitationRisk
-from icil.algorithms.vrex import VREx
-from icil.collect import collect
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.evaluate import evaluate_policy
-from icil.policy import Policy, from_fit
-from icil.predict import export_policy, load_exported
+from icil.evaluation.control import evaluate_policy
+from icil.methods import METHODS, build_method, get_method, irm
+from icil.methods.bc import BC
+from icil.methods.coral import CORAL, coral_penalty, env_feature_moments
+from icil.methods.groupdro import GroupDRO, groupdro_weights, uniform_weights
+from icil.methods.method import Batch, DataSpec
+from icil.methods.train_state import ImitationRisk
+from icil.methods.vrex import VREx
+from icil.policy.predict import export_policy, load_exported
+from icil.policy.trained import Policy, from_fit
+from icil.suites.collect import collect
 from test_baselines import separable_data
 
 MIXINS = {"bc-vrex": VREx, "bc-groupdro": GroupDRO, "bc-coral": CORAL}

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from icil.metrics import action_matching
+from icil.evaluation.metrics import action_matching
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -2,7 +2,7 @@
 intervals in table 2's rows and report.
 
 ``reference`` is icil's rule written with scikit-learn: binary scores of P(action 1), and with more
-actions the macro mean over the actions that occur (see ``icil.metrics``). The edge-case tests also
+actions the macro mean over the actions that occur (see ``icil.evaluation.metrics``). The edge-case tests also
 pin what scikit-learn itself does where icil's rule departs from a plain call.
 """
 
@@ -17,20 +17,21 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sklearn.metrics import accuracy_score, average_precision_score, roc_auc_score
 
-import icil.metrics
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.envs.clinical import get_clinical_suite
+import icil.evaluation.metrics
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.evaluate import action_match_table
+from icil.evaluation.control import action_match_table
+from icil.evaluation.metrics import INTERVAL_NAMES, METRIC_NAMES, action_matching, bootstrap_ci
 from icil.experiments import table2
 from icil.experiments.figures import report_directory
 from icil.experiments.results_migration import migrate_results
 from icil.experiments.results_schema import SCHEMA_FILE
 from icil.experiments.results_table import ResultsTable
 from icil.experiments.suites import clinical_rows
-from icil.metrics import INTERVAL_NAMES, METRIC_NAMES, action_matching, bootstrap_ci
-from icil.policy import from_fit
+from icil.methods import build_method
+from icil.methods.method import DataSpec
+from icil.policy.trained import from_fit
+from icil.suites.clinical import get_clinical_suite
 
 # derandomize: CI draws the same examples every run
 CASES = settings(
@@ -247,7 +248,7 @@ def test_bootstrap_is_reproducible_and_the_same_in_any_chunking(monkeypatch):
     first = bootstrap_ci(actions, probabilities, n_boot=50, seed=7)
     assert bootstrap_ci(actions, probabilities, n_boot=50, seed=7) == first
     assert bootstrap_ci(actions, probabilities, n_boot=50, seed=8) != first
-    monkeypatch.setattr(icil.metrics, "BOOTSTRAP_CELLS", 450)  # 2 replicates per chunk, not all 50
+    monkeypatch.setattr(icil.evaluation.metrics, "BOOTSTRAP_CELLS", 450)  # 2 replicates per chunk, not all 50
     assert_scores(bootstrap_ci(actions, probabilities, n_boot=50, seed=7), first)
     point = action_matching(actions, probabilities)
     assert all(first[f"{m}_lo"] <= point[m] <= first[f"{m}_hi"] for m in METRIC_NAMES)

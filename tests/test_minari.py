@@ -16,13 +16,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from icil.collect import collect
-from icil.data import Transitions
-from icil.dataset_store import load_dataset, save_dataset
+from icil.data.store import load_dataset, save_dataset
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
 from icil.minari_io.from_minari import import_minari
 from icil.minari_io.to_minari import export_minari
-from icil.suites import get_suite
+from icil.suites.collect import collect
+from icil.suites.control import get_suite
 from in_process import run_icil
 
 minari = pytest.importorskip("minari")

@@ -20,18 +20,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from icil.collect import collect, collect_to_dir
-from icil.dataset_store import load_dataset, save_dataset
-from icil.envs.registration import ENV_IDS
+from icil.data.frames import EpisodeFrames, load_frame_dataset, save_frame_dataset
+from icil.data.store import load_dataset, save_dataset
+from icil.envs.rollout import random_policy
 from icil.errors import IcilError
-from icil.evaluate import evaluate_act, evaluation_seeds
-from icil.frame_data import EpisodeFrames, load_frame_dataset, save_frame_dataset
+from icil.evaluation.control import evaluate_act, evaluation_seeds
 from icil.minari_io.from_minari import import_minari
 from icil.minari_io.to_minari import export_minari, export_to_minari
-from icil.pixel_suite import PixelSuite
-from icil.policy import Policy
-from icil.rollout import random_policy
-from icil.suites import get_suite
+from icil.policy.trained import Policy
+from icil.suites.collect import collect, collect_to_dir
+from icil.suites.control import get_suite
+from icil.suites.pixels import PixelSuite
+from icil.suites.registration import ENV_IDS
 from in_process import run_icil
 
 minari = pytest.importorskip("minari")
@@ -232,7 +232,7 @@ def test_frames_record_no_environment_and_come_back_as_frames(tmp_path, root, ca
 
 def test_clinical_cohorts_record_no_environment_and_their_filled_fields(tmp_path, root):
     pytest.importorskip("icu_sepsis")
-    from icil.envs.clinical import get_clinical_suite
+    from icil.suites.clinical import get_clinical_suite
 
     suite = get_clinical_suite(n_patients=4)
     cohorts = suite.cohorts(0)

@@ -13,15 +13,15 @@ import pytest
 from typer.testing import CliRunner
 
 from icil import cli
-from icil.algorithms import METHODS
 from icil.cli import help_texts
-from icil.env_pool import EnvBank
 from icil.envs.box2d import BOX2D_INSTALL, needs_box2d, require_box2d
+from icil.envs.pool import EnvBank
+from icil.envs.rollout import record_episodes
 from icil.errors import IcilError
 from icil.experiments.grid import EXPERIMENTS
 from icil.experiments.suites import SUITE_KINDS
-from icil.rollout import record_episodes
-from icil.suites import TASKS
+from icil.methods import METHODS
+from icil.suites.control import TASKS
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]

@@ -9,18 +9,20 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from icil.env_pool import EnvBank, IntDiscrete
+from icil.envs.pool import EnvBank, IntDiscrete
+from icil.envs.rollout import EpisodeGroup, run_episode_groups
 from icil.experts import load_expert
-from icil.rollout import EpisodeGroup, run_episode_groups
 
 FIT_SCRIPT = """
 import json, sys
 import jax, numpy as np
-import icil
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.collect import collect
-from icil.suites import get_suite
+from icil.runtime.backend import use_all_cores
+use_all_cores()
+from icil.methods import build_method
+from icil.engine.training import fit
+from icil.methods.method import DataSpec
+from icil.suites.collect import collect
+from icil.suites.control import get_suite
 
 runs = int(sys.argv[1])
 data = [collect(get_suite("cartpole"), 1, seed=r) for r in range(runs)]

@@ -13,17 +13,18 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from icil.algorithms import build_method, fit
-from icil.algorithms.icil import init_dense_params
-from icil.algorithms.method import DataSpec
 from icil.cli import app
-from icil.dataset_store import save_dataset
-from icil.envs.clinical import get_clinical_suite
+from icil.data.store import save_dataset
+from icil.data.tabular.from_table import transitions_from_table
+from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.policy import Policy, from_fit
-from icil.predict import export_policy, load_exported, predict_dataset, predict_table, sidecar_path
-from icil.suites import get_suite
-from icil.tabular.from_table import transitions_from_table
+from icil.methods import build_method
+from icil.methods.icil import init_dense_params
+from icil.methods.method import DataSpec
+from icil.policy.predict import export_policy, load_exported, predict_dataset, predict_table, sidecar_path
+from icil.policy.trained import Policy, from_fit
+from icil.suites.clinical import get_clinical_suite
+from icil.suites.control import get_suite
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:

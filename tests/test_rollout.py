@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from icil.envs.acrobot import AcrobotVectorEnv
+from icil.envs.rollout import EpisodeGroup, run_episode_groups, run_episodes
 from icil.experts import load_expert
-from icil.rollout import EpisodeGroup, run_episode_groups, run_episodes
 
 
 def test_vectorized_acrobot_follows_gymnasium_step_for_step():

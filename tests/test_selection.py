@@ -18,7 +18,6 @@ import pandas as pd
 import pytest
 
 from grids import tiny_grid_toml
-from icil.algorithms import METHODS, get_method
 from icil.errors import IcilError
 from icil.experiments import selection
 from icil.experiments.figures import report_directory
@@ -32,7 +31,8 @@ from icil.experiments.selection import fit_search, search_cell
 from icil.experiments.suites import demonstrations
 from icil.experiments.sweep_files import SUPERSEDED_SEARCH_FILE, record_search
 from icil.experiments.trained_configs import FIT_FILE
-from icil.suites import ControlSuite, get_suite
+from icil.methods import METHODS, get_method
+from icil.suites.control import ControlSuite, get_suite
 
 SELECTION = """
 [selection]

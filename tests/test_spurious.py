@@ -2,7 +2,7 @@ import gymnasium as gym
 import numpy as np
 
 from icil.envs.spurious import SpuriousObservation
-from icil.suites import get_suite
+from icil.suites.control import get_suite
 
 
 def test_training_environments_exact_spurious_block():
@@ -59,7 +59,7 @@ def test_reference_returns_match_their_measurement():
     import json
     from pathlib import Path
 
-    from icil.suites import TASKS
+    from icil.suites.control import TASKS
 
     measured = json.loads((Path(__file__).parents[1] / "benchmarks" / "reference_returns.json").read_text())
     for task, info in TASKS.items():

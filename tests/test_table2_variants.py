@@ -11,7 +11,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from icil.envs.clinical import SPURIOUS_MECHANISMS, clinical_suite_from_json, get_clinical_suite
 from icil.envs.sepsis_mdp import N_COVARIATES
 from icil.errors import IcilError
 from icil.experiments import calibration
@@ -23,6 +22,7 @@ from icil.experiments.runner import run_cell, run_grid
 from icil.experiments.suites import experiment_suite
 from icil.experiments.sweep_state import table_path
 from icil.experiments.variant_rule import RULE, RULE_V1, choose_variant
+from icil.suites.clinical import SPURIOUS_MECHANISMS, clinical_suite_from_json, get_clinical_suite
 
 N_PATIENTS = 150
 P = {"hospital-1": 0.1, "hospital-2": 0.2, "hospital-3": 0.8}

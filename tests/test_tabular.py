@@ -6,12 +6,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from icil.data import Transitions
-from icil.envs.clinical import get_clinical_suite
+from icil.data.tabular.from_table import transitions_from_table
+from icil.data.tabular.history import history_observations
+from icil.data.tabular.to_table import transitions_to_table
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
-from icil.tabular.from_table import transitions_from_table
-from icil.tabular.history import history_observations
-from icil.tabular.to_table import transitions_to_table
+from icil.suites.clinical import get_clinical_suite
 
 FIELDS = ("obs", "actions", "next_obs", "terminated", "env_ids", "episode_ids", "timesteps")
 

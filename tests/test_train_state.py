@@ -1,4 +1,4 @@
-"""The shared optimiser step (``icil.algorithms.train_state``)."""
+"""The shared optimiser step (``icil.methods.train_state``)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import optax
 import pytest
 
-from icil.algorithms.train_state import (
+from icil.methods.train_state import (
     Successive,
     TrainState,
     clip_grad_norm,

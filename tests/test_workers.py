@@ -12,7 +12,7 @@ from grids import tiny_grid_toml
 
 PARENT = """
 import sys, time
-from icil.workers import WorkerProcess
+from icil.runtime.workers import WorkerProcess
 worker = WorkerProcess("busy_worker")
 worker.send("work")  # the worker is now busy for ten minutes
 print(worker.process.pid, flush=True)
@@ -21,7 +21,7 @@ time.sleep(600)
 
 BUSY_WORKER = """
 import time
-from icil.workers import serve
+from icil.runtime.workers import serve
 serve(lambda message: time.sleep(600))
 """
 
@@ -58,12 +58,13 @@ def test_a_busy_worker_ends_when_its_parent_is_killed(tmp_path):
 
 TRAINING_WORKER = """
 from pathlib import Path
-from icil.algorithms import build_method, fit
-from icil.algorithms.method import DataSpec
-from icil.algorithms.checkpoint import TrainingCheckpoint
-from icil.collect import collect
-from icil.suites import get_suite
-from icil.workers import serve
+from icil.methods import build_method
+from icil.engine.training import fit
+from icil.methods.method import DataSpec
+from icil.engine.checkpoint import TrainingCheckpoint
+from icil.suites.collect import collect
+from icil.suites.control import get_suite
+from icil.runtime.workers import serve
 
 def train(folder):
     data = collect(get_suite("cartpole"), n_traj=1, seed=0)
@@ -77,8 +78,8 @@ serve(train)
 
 
 def test_an_interrupted_worker_keeps_its_training_to_the_last_finished_chunk(tmp_path, monkeypatch):
-    from icil.algorithms.checkpoint import PROGRESS_FILE
-    from icil.workers import WorkerProcess
+    from icil.engine.checkpoint import PROGRESS_FILE
+    from icil.runtime.workers import WorkerProcess
 
     (tmp_path / "training_worker.py").write_text(TRAINING_WORKER)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), *sys.path]))
@@ -142,13 +143,14 @@ def test_sigterm_to_a_sweep_ends_its_cell_workers(tmp_path):
 
 AFFINITY_WORKER = """
 import os
-from icil.workers import serve
+from icil.runtime.workers import serve
 serve(lambda message: sorted(os.sched_getaffinity(0)))
 """
 
 
 def test_workers_are_dealt_disjoint_cpus_and_pinned_to_them(tmp_path, monkeypatch):
-    from icil.workers import WorkerProcess, cpu_shares
+    from icil.runtime.backend import cpu_shares
+    from icil.runtime.workers import WorkerProcess
 
     cpus = sorted(os.sched_getaffinity(0))
     shares = cpu_shares(len(cpus))
@@ -170,6 +172,24 @@ def test_workers_are_dealt_disjoint_cpus_and_pinned_to_them(tmp_path, monkeypatc
 def test_a_bad_cpu_list_is_refused_by_name():
     environment = {**os.environ, "ICIL_CPUS": "0,x"}
     result = subprocess.run(
-        [sys.executable, "-c", "import icil"], env=environment, capture_output=True, text=True
+        [sys.executable, "-c", USE_ALL_CORES], env=environment, capture_output=True, text=True
     )
     assert result.returncode != 0 and "ICIL_CPUS must list CPU ids" in result.stderr
+
+
+USE_ALL_CORES = "from icil.runtime.backend import use_all_cores; use_all_cores()"
+REPORT = "import json, os, jax; print(json.dumps([os.environ.get('XLA_FLAGS'), sorted(os.sched_getaffinity(0)), jax.device_count()]))"
+
+
+def test_importing_icil_sets_no_xla_flag_and_pins_nothing_and_use_all_cores_does_both():
+    environment = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    environment.update(ICIL_CPUS="0", ICIL_CORES="2")
+
+    def report(code: str) -> list:
+        done = subprocess.run([sys.executable, "-c", code], env=environment, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout.splitlines()[-1])
+
+    assert report(f"import icil; {REPORT}") == [None, sorted(os.sched_getaffinity(0)), 1]
+    flags, cpus, devices = report(f"import icil; {USE_ALL_CORES}; {REPORT}")
+    assert (flags, cpus, devices) == ("--xla_force_host_platform_device_count=2", [0], 2)

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from icil.errors import MAX_RUNS, IcilError
 
 if TYPE_CHECKING:
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
 MAX_SEED = 2**32 - 1  # what a JAX PRNG key and numpy's SeedSequence both take
 
@@ -57,6 +57,6 @@ def check_new_directory(path: Path, flag: str = "--out") -> None:
 
 
 def loaded_policy(policy: Policy | str | Path) -> Policy:
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
     return policy if isinstance(policy, Policy) else Policy.load(Path(policy))

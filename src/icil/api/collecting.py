@@ -8,16 +8,17 @@ from typing import TYPE_CHECKING, Any
 from icil.api.arguments import check_at_least, check_new_directory, check_seed
 from icil.api.console import status
 from icil.errors import IcilError
+from icil.runtime.backend import use_all_cores
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
 
     from rich.console import Console
 
-    from icil.dataset_store import Dataset
-    from icil.frame_data import FrameTransitions
-    from icil.pixel_suite import PixelSuite
-    from icil.suites import ControlSuite
+    from icil.data.frames import FrameTransitions
+    from icil.data.store import Dataset
+    from icil.suites.control import ControlSuite
+    from icil.suites.pixels import PixelSuite
 
 IN_MEMORY = Path("<memory>")
 """``Dataset.path`` of demonstrations collected without ``out`` (as ``Transitions.source``)."""
@@ -37,13 +38,13 @@ def collect(
 
     Args:
         suite: A suite name (``"cartpole"``, ``"acrobot"``, ``"lunarlander"``; ``"beamrider"``
-            for pixels, with the ``atari`` extra) or a suite object (``icil.suites.get_suite``,
-            ``icil.pixel_suite.PixelSuite``).
+            for pixels, with the ``atari`` extra) or a suite object (``icil.suites.control.get_suite``,
+            ``icil.suites.pixels.PixelSuite``).
         n_traj: Trajectories (games) per training environment.
         seed: The seed of the episodes and the observation noise; the same seed gives the same data.
         out: A new (or empty) directory to save the dataset in, as ``icil collect --out`` does.
         console: Where a status line shows while the expert plays (default: nothing shown).
-        **suite_options: With a control suite's name, the options of ``icil.suites.get_suite``
+        **suite_options: With a control suite's name, the options of ``icil.suites.control.get_suite``
             (``n_spurious``, ``include_id``, ``stride``, ``protocol``, ...).
 
     Returns:
@@ -51,12 +52,13 @@ def collect(
         its manifest (the suite, expert, seed and versions; with ``out``, the saved
         ``manifest.json``) and its path (``out``, or ``<memory>``).
     """
-    from icil.collect import collect_dataset
-    from icil.dataset_manifest import MANIFEST
-    from icil.dataset_store import Dataset, save_dataset
-    from icil.frame_data import save_frame_dataset
+    use_all_cores()
+    from icil.data.frames import save_frame_dataset
+    from icil.data.json_files import read_json_object
+    from icil.data.manifest import MANIFEST
+    from icil.data.store import Dataset, save_dataset
     from icil.io import staged_output
-    from icil.json_files import read_json_object
+    from icil.suites.collect import collect_dataset
 
     if out is not None:
         out = Path(out)
@@ -90,12 +92,12 @@ def _collection_suite(
             raise IcilError(f"suite options ({', '.join(options)}) go with a suite name, not a suite object")
         return suite
     if suite in PIXEL_SUITES:
-        from icil.pixel_suite import PixelSuite
+        from icil.suites.pixels import PixelSuite
 
         if options:
             raise IcilError(f"suite {suite} takes no options, got {', '.join(options)}")
         return PixelSuite(suite)
-    from icil.suites import get_suite
+    from icil.suites.control import get_suite
 
     return get_suite(suite, **options)
 
@@ -107,9 +109,9 @@ def _record_games(
     as a grid's games are, with their manifest."""
     import importlib.metadata
 
-    from icil.collect import package_versions
-    from icil.collect_frames import collect_frame_demonstrations
     from icil.experts.atari import load_atari_expert
+    from icil.suites.collect import package_versions
+    from icil.suites.collect_frames import collect_frame_demonstrations
 
     expert = load_atari_expert(suite.name)
     with status(console, f"recording {n_traj} expert games per training camera of {suite.name}"):

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Literal
 from icil.api.arguments import check_at_least, loaded_policy
 from icil.api.console import status
 from icil.errors import IcilError
+from icil.runtime.backend import use_all_cores
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -17,10 +18,10 @@ if TYPE_CHECKING:
     import pandas as pd
     from rich.console import Console
 
-    from icil.dataset_store import Dataset
-    from icil.pixel_suite import PixelSuite
-    from icil.policy import Policy
-    from icil.suites import ControlSuite
+    from icil.data.store import Dataset
+    from icil.policy.trained import Policy
+    from icil.suites.control import ControlSuite
+    from icil.suites.pixels import PixelSuite
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,7 @@ class Evaluation:
     def summary(self) -> pd.DataFrame:
         """Per environment, mean, standard deviation, count and standard error over runs of the
         normalized return (returns) or of the accuracy ``acc`` (action matching)."""
-        from icil.evaluate import summarize
+        from icil.evaluation.control import summarize
 
         return summarize(self.rows, value="normalized_return" if self.kind == "returns" else "acc")
 
@@ -76,6 +77,7 @@ def evaluate(
     Returns:
         The rows with the method, what was evaluated and the kind of evaluation.
     """
+    use_all_cores()
     from icil.io import check_output_file, write_csv
 
     target = None if out is None else check_output_file(Path(out))
@@ -102,7 +104,7 @@ def _returns(
     episodes: int,
     console: Console | None,
 ) -> Evaluation:
-    from icil.evaluate import evaluate_policy
+    from icil.evaluation.control import evaluate_policy
 
     chosen = _evaluation_suite(policy, suite)
     policy.check_suite(chosen)
@@ -115,7 +117,7 @@ def _returns(
 
 def _evaluation_suite(policy: Policy, suite: str | ControlSuite | PixelSuite | None) -> ControlSuite:
     """The suite the policy was trained on (``suite`` must agree), or ``suite`` where none is recorded."""
-    from icil.suites import get_suite, suite_from_json
+    from icil.suites.control import get_suite, suite_from_json
 
     if suite is not None and not isinstance(suite, str):
         return suite  # its options are checked against the recorded ones by check_suite
@@ -137,8 +139,8 @@ def _frame_returns(
     episodes: int,
     console: Console | None,
 ) -> Evaluation:
-    from icil.evaluate_frames import evaluate_frame_policy
-    from icil.pixel_suite import PixelSuite
+    from icil.evaluation.frames import evaluate_frame_policy
+    from icil.suites.pixels import PixelSuite
 
     given = suite if suite is None or isinstance(suite, str) else suite.name
     name = (policy.info.get("suite") or {}).get("name", given)
@@ -151,8 +153,8 @@ def _frame_returns(
 
 
 def _action_matching(policy: Policy, data: Dataset | str | Path) -> Evaluation:
-    from icil.dataset_store import Dataset, load_dataset
-    from icil.evaluate import action_match_table
+    from icil.data.store import Dataset, load_dataset
+    from icil.evaluation.control import action_match_table
 
     dataset = data if isinstance(data, Dataset) else load_dataset(Path(data))
     policy.check_dataset(dataset)

@@ -7,11 +7,12 @@ from typing import TYPE_CHECKING, Any
 
 from icil.api.arguments import loaded_policy
 from icil.errors import IcilError
+from icil.runtime.backend import use_all_cores
 
 if TYPE_CHECKING:
     import numpy as np
 
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
 
 def predict(policy: Policy | str | Path, observations: np.ndarray, *, run: int | None = None) -> np.ndarray:
@@ -26,6 +27,7 @@ def predict(policy: Policy | str | Path, observations: np.ndarray, *, run: int |
     Returns:
         Integer actions ``(n_runs, n)``, or ``(n,)`` for one ``run``.
     """
+    use_all_cores()
     import numpy as np
 
     loaded = loaded_policy(policy)

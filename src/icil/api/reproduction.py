@@ -6,6 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from icil.runtime.backend import use_all_cores
+
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
@@ -103,4 +105,5 @@ def reproduce(
     Returns:
         The tables, the figures and reports written, and the calibration's choice lines.
     """
+    use_all_cores()
     return prepare_sweep(experiment, suite, quick, out, **options).run(on_cell)

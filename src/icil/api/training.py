@@ -9,19 +9,20 @@ from typing import TYPE_CHECKING, Any
 from icil.api.arguments import check_run_seeds
 from icil.api.console import quiet
 from icil.errors import IcilError
+from icil.runtime.backend import use_all_cores
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Mapping, Sequence
 
     from rich.console import Console
 
-    from icil.algorithms.checkpoint import Resumed
-    from icil.algorithms.method import Method
-    from icil.algorithms.training import FitResult
-    from icil.data import Transitions
-    from icil.dataset_store import Dataset
-    from icil.frame_data import FrameTransitions
-    from icil.policy import Policy
+    from icil.data.frames import FrameTransitions
+    from icil.data.store import Dataset
+    from icil.data.transitions import Transitions
+    from icil.engine.checkpoint import Resumed
+    from icil.engine.training import FitResult
+    from icil.methods.method import Method
+    from icil.policy.trained import Policy
 
 TRAINING_CHECKPOINT = "training"
 """In ``train``'s ``out`` while it trains: the checkpoint a stopped training resumes from."""
@@ -41,9 +42,9 @@ def train(
     """Train a method on demonstrations, every seed's run in one compiled program.
 
     Args:
-        data: A dataset (``collect``'s, or ``icil.dataset_store.load_dataset``'s), plain transitions, or
+        data: A dataset (``collect``'s, or ``icil.data.store.load_dataset``'s), plain transitions, or
             the path of a dataset directory made by ``icil collect``.
-        method: A method of ``icil.algorithms.METHODS`` (``"bc"``, ``"icil"``, ``"edm"``, ...).
+        method: A method of ``icil.methods.METHODS`` (``"bc"``, ``"icil"``, ``"edm"``, ...).
         seeds: One seed, or the seeds of runs trained together on the same data.
         config: Changes to the method's default config (``{"steps": 2000, "learning_rate": 3e-4}``).
         out: A new policy directory: the policy (``policy.json``, ``params.msgpack``) and its
@@ -58,10 +59,11 @@ def train(
     Returns:
         The policy of every run, with its provenance in ``info`` (data, suite, seconds, holdout).
     """
-    from icil.algorithms import build_method, get_method
-    from icil.algorithms.method import DataSpec
+    use_all_cores()
     from icil.experiments.curves import split_for_training
-    from icil.policy import from_fit
+    from icil.methods import build_method, get_method
+    from icil.methods.method import DataSpec
+    from icil.policy.trained import from_fit
 
     out = None if out is None else Path(out)
     tensorboard = None if tensorboard is None else Path(tensorboard)
@@ -93,7 +95,7 @@ def check_training_output(out: Path, tensorboard: Path | None = None) -> None:
     stopped training's checkpoint (and the ``tensorboard`` folder, when it is inside): a policy
     is not mixed into other files."""
     from icil.io import check_output_directory
-    from icil.policy import CONFIG_FILE
+    from icil.policy.trained import CONFIG_FILE
 
     check_output_directory(out)
     if tensorboard is not None:
@@ -134,9 +136,9 @@ def _fit(
 ) -> FitResult:
     """Every run on ``transitions``, its curves scored on ``split`` and logged to ``tensorboard``
     where given, checkpointed in ``out/training`` where ``out`` is given."""
-    from icil.algorithms.checkpoint import TrainingCheckpoint
+    from icil.engine.checkpoint import TrainingCheckpoint
+    from icil.engine.progress import fit_with_progress
     from icil.experiments.curves import CurveRecorder
-    from icil.progress import fit_with_progress
 
     console = quiet() if console is None else console
     checkpoint = None
@@ -153,9 +155,9 @@ def _fit(
 def _training_data(data: Dataset | Transitions | FrameTransitions | str | Path) -> Dataset:
     """``data`` as a dataset: a directory loaded (either kind); transitions with an empty manifest,
     their source as path."""
-    from icil.data import Transitions
-    from icil.dataset_store import Dataset
-    from icil.frame_data import FrameTransitions, load_any_dataset
+    from icil.data.frames import FrameTransitions, load_any_dataset
+    from icil.data.store import Dataset
+    from icil.data.transitions import Transitions
 
     if isinstance(data, str | Path):
         return load_any_dataset(Path(data))
@@ -169,10 +171,10 @@ def _training_data(data: Dataset | Transitions | FrameTransitions | str | Path) 
 def _save_training(policy: Policy, history: list[dict[str, Any]], out: Path) -> None:
     """The policy and its curves, written beside ``out`` and moved in once complete, policy.json
     last: ``out`` never holds half a policy; then the training's checkpoint is removed."""
-    from icil.algorithms.checkpoint import TrainingCheckpoint
+    from icil.engine.checkpoint import TrainingCheckpoint
     from icil.experiments.curves import write_history
     from icil.io import staged_output
-    from icil.policy import CONFIG_FILE
+    from icil.policy.trained import CONFIG_FILE
 
     with staged_output(out, merge=True, last=CONFIG_FILE) as staging:
         policy.save(staging)

@@ -61,7 +61,10 @@ def _main_options(
     ] = True,
 ) -> None:
     """Invariant Causal Imitation Learning: learn from several environments, act well in a new one."""
-    from icil.compile_cache import disable_compilation_cache, enable_compilation_cache
+    from icil.runtime.backend import use_all_cores
+    from icil.runtime.compile_cache import disable_compilation_cache, enable_compilation_cache
+
+    use_all_cores()
 
     if compile_cache:
         enable_compilation_cache()

@@ -109,10 +109,10 @@ def collect(
 
 def _collect_table(source: Path, out: Path, options: dict) -> None:
     """Training sites to OUT (or OUT/train with a test site), the held-out site to OUT/test."""
-    from icil.collect import package_versions
-    from icil.dataset_store import save_dataset
+    from icil.data.store import save_dataset
+    from icil.data.tabular.from_table import transitions_from_table
     from icil.io import staged_output
-    from icil.tabular.from_table import transitions_from_table
+    from icil.suites.collect import package_versions
 
     if not source.is_file():
         raise IcilError(f"{source}: file not found")
@@ -133,7 +133,7 @@ def _collect_table(source: Path, out: Path, options: dict) -> None:
 
 def _collect_minari(ids: list[str], out: Path, root: Path | None) -> None:
     """Minari datasets, one environment each, saved as the icil dataset OUT."""
-    from icil.frame_data import load_any_dataset
+    from icil.data.frames import load_any_dataset
     from icil.minari_io.from_minari import import_minari_to_dir
 
     check_new_directory(out)

@@ -19,7 +19,7 @@ def demo(
     steps: Annotated[int | None, typer.Option(help="updates per method (default 10k)")] = None,
 ) -> None:
     """BC and ICIL on CartPole: 10 trajectories per training environment, 3 runs."""
-    from icil.demo import run_demo
+    from icil.api.demo import run_demo
 
     check_runs(seeds, "--seeds")
     run_demo(out, n_traj=n_traj, seeds=seeds, episodes=episodes, steps=steps, console=console)

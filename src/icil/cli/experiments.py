@@ -79,9 +79,9 @@ def reproduce(
     ] = False,
 ) -> None:
     """Run one of the paper's experiments (resumable), then draw its figures and report."""
+    from icil.engine.progress import sweep_progress
     from icil.experiments.sweep import check_sweep_options
     from icil.io import output_lock
-    from icil.progress import sweep_progress
 
     check_sweep_options(out, jobs, backend, n_configs)
     sweep = api.prepare_sweep(
@@ -188,8 +188,8 @@ def diagnose(
 ) -> None:
     """The decomposition report: BC, EDM, ICIL and official-code ICIL with and without the identifier,
     with the paper's and the official test factors; says per suite whether methods can be told apart."""
+    from icil.engine.progress import sweep_progress
     from icil.experiments.diagnosis import METHODS, SUITES, DiagnosisSettings, run_diagnosis
-    from icil.progress import sweep_progress
 
     for value, flag in ((n_traj, "--n-traj"), (runs, "--runs"), (steps, "--steps"), (episodes, "--episodes")):
         check_at_least(value, flag)

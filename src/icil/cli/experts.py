@@ -56,9 +56,9 @@ def _train_atari_expert(
     checkpoint: Path,
     minutes: float | None,
 ) -> None:
+    from icil.engine.progress import progress_bar
     from icil.experts.atari import WEIGHTS_ROOT
     from icil.experts.ppo_atari import PPOSettings, train_atari_ppo
-    from icil.progress import progress_bar
 
     if algo != "ppo":
         raise IcilError(f"the {task} expert is trained with ppo only, got --algo {algo}")

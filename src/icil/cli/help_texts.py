@@ -6,9 +6,9 @@ from __future__ import annotations
 METHOD_NAMES = (
     "bc, bc-irm, rcal, rcal-irm, edm, edm-irm, valuedice, valuedice-irm, bc-vrex, bc-groupdro, bc-coral, icil"
 )
-"""``icil.algorithms.METHODS``."""
+"""``icil.methods.METHODS``."""
 CONTROL_SUITES = "cartpole, acrobot or lunarlander"
 EXPERT_TASKS = "cartpole, acrobot, lunarlander or beamrider"
-"""``icil.suites.TASKS``; lunarlander needs the box2d extra."""
+"""``icil.suites.control.TASKS``; lunarlander needs the box2d extra."""
 GRID_SUITES = "cartpole, acrobot, lunarlander, beamrider, icu-hospitals"
 """``icil.experiments.suites.SUITE_KINDS``: the control suites, the pixel suite and the clinical one."""

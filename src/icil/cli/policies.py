@@ -118,9 +118,9 @@ def predict(
     ] = "action",
 ) -> None:
     """Action probabilities of each run for every row of a dataset or table, written to a file."""
-    from icil.dataset_store import load_dataset
-    from icil.policy import Policy
-    from icil.predict import check_prediction_file, predict_dataset, predict_table, write_predictions
+    from icil.data.store import load_dataset
+    from icil.policy.predict import check_prediction_file, predict_dataset, predict_table, write_predictions
+    from icil.policy.trained import Policy
 
     target = check_prediction_file(out)
     if (data is None) == (table is None):
@@ -150,8 +150,8 @@ def export_policy_command(
     platforms: Annotated[str, typer.Option(help="comma-separated: cpu, cuda, rocm, tpu")] = "cpu,cuda",
 ) -> None:
     """Export one run as a serialized JAX function (observations to action probabilities, any batch)."""
-    from icil.policy import Policy
-    from icil.predict import check_export_file, check_platforms, export_policy, sidecar_path
+    from icil.policy.predict import check_export_file, check_platforms, export_policy, sidecar_path
+    from icil.policy.trained import Policy
 
     target = check_export_file(out)
     chosen = check_platforms(str_list(platforms) or [])

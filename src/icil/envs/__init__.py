@@ -1,0 +1,1 @@
+"""The environments the suites are made of, and stepping many of them at once (``rollout``, ``pool``)."""

@@ -27,8 +27,8 @@ from functools import cache
 
 import numpy as np
 
+from icil.data.frames import FRAME_SHAPE, STACK
 from icil.errors import IcilError
-from icil.frame_data import FRAME_SHAPE, STACK
 
 RAW_SHAPE = (210, 160)
 FIRE = 1

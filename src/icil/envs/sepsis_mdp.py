@@ -1,4 +1,4 @@
-"""The ICU-Sepsis MDP (PyPI ``icu-sepsis``) that the ``icu-hospitals`` suite (``icil.envs.clinical``)
+"""The ICU-Sepsis MDP (PyPI ``icu-sepsis``) that the ``icu-hospitals`` suite (``icil.suites.clinical``)
 samples its patients from, and the sampling of stays under the clinicians' policy.
 
 MIMIC-III needs credentialed access, so the hospitals are simulated from **ICU-Sepsis** (PyPI

@@ -1,7 +1,7 @@
 """Calibration of table 2's spurious features, and the pre-registered choice of the headline variant.
 
 The paper's sentence on how the ICU spurious features are drawn reads several ways (see
-``icil.envs.clinical``). ``icil reproduce table2-calibration`` runs BC and the reference rows
+``icil.suites.clinical``). ``icil reproduce table2-calibration`` runs BC and the reference rows
 (``covariates-only``, ``spurious-only``, the clinicians) on each variant (mechanism x k); this module
 reads those tables, applies ``RULE`` and writes, beside them:
 
@@ -55,7 +55,7 @@ def load_calibration(root: Path) -> tuple[pd.DataFrame, dict[str, Variant]]:
     """Every variant table under ``root`` (``OUT/table2/calibration``: ``<variant>-k<k>/<suite>/``),
     as one frame with ``variant`` and ``role`` columns, and each variant's description (from the
     ``configs.json`` beside its table)."""
-    from icil.envs.clinical import get_clinical_suite
+    from icil.suites.clinical import get_clinical_suite
 
     tables = sorted(Path(root).glob("*/*/results.csv"))
     if not tables:

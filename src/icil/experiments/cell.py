@@ -15,7 +15,7 @@ from typing import Any
 
 from icil.errors import IcilError
 from icil.experiments.search_space import Selection
-from icil.pixel_suite import PIXEL_TASKS
+from icil.suites.pixels import PIXEL_TASKS
 
 ABLATIONS: dict[str, dict[str, bool]] = {
     "full": {},
@@ -81,7 +81,7 @@ class Cell:
     def method_config(self) -> dict[str, Any] | None:
         """The learner's full config (defaults included); None for a reference row read off the data
         (the clinicians'), and for an invalid config (the cell then fails and its row holds the error)."""
-        from icil.algorithms import METHODS, get_method
+        from icil.methods import METHODS, get_method
 
         if self.learner not in METHODS:
             return None

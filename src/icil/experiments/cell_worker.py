@@ -2,7 +2,7 @@
 Each message is ``(cell, saved)``, the arguments of ``run_cell``."""
 
 from icil.experiments.runner import run_cell
-from icil.workers import serve
+from icil.runtime.workers import serve
 
 if __name__ == "__main__":
     serve(lambda job: run_cell(*job))

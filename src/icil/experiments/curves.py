@@ -28,8 +28,8 @@ from icil.experiments.holdout import action_scores, split_holdout
 from icil.io import check_name, resolve_inside, write_csv
 
 if TYPE_CHECKING:  # `icil report` reads curves without loading jax
-    from icil.algorithms.method import Method, State
-    from icil.data import Transitions
+    from icil.data.transitions import Transitions
+    from icil.methods.method import Method, State
 
 HISTORY_FILE = "history.csv"
 CURVES_FOLDER = "curves"
@@ -168,7 +168,7 @@ class CurveRecorder:
         """The policy of ``state`` scored on every run's training and held-out splits."""
         if self.split is None or phase != self.policy_phase:
             return None
-        from icil.policy import from_fit
+        from icil.policy.trained import from_fit
 
         train, heldout = self.split
         policy = from_fit(self.learner, state, self.seeds, {})

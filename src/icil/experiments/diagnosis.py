@@ -31,7 +31,7 @@ import pandas as pd
 
 from icil.errors import IcilError
 from icil.io import atomic_write, check_output_directory, output_lock, resolve_inside, write_csv
-from icil.suites import ControlSuite, get_suite
+from icil.suites.control import ControlSuite, get_suite
 
 SUITES = ("cartpole", "acrobot", "lunarlander")
 METHODS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -114,11 +114,12 @@ def diagnosis_cells(suites: Sequence[str], methods: Sequence[str]) -> list[Diagn
 
 def run_cell(cell: DiagnosisCell, settings: DiagnosisSettings) -> pd.DataFrame:
     """Train ``cell``'s method on ``settings.runs`` runs of its variant and roll it out in train0 and test."""
-    from icil.algorithms import build_method, fit
-    from icil.algorithms.method import DataSpec
-    from icil.evaluate import evaluate_policy
+    from icil.engine.training import fit
+    from icil.evaluation.control import evaluate_policy
     from icil.experiments.suites import demonstrations
-    from icil.policy import from_fit
+    from icil.methods import build_method
+    from icil.methods.method import DataSpec
+    from icil.policy.trained import from_fit
 
     started = time.perf_counter()
     suite = cell.variant.suite(cell.suite)

@@ -365,7 +365,7 @@ def _with_quick(table: dict[str, Any], quick_table: dict[str, Any], path: Path) 
 
 
 def _check_spaces(selection: Selection, methods: Sequence[str], source: Path) -> None:
-    from icil.algorithms import METHODS
+    from icil.methods import METHODS
 
     learners = dict.fromkeys(learner_of(m) for m in methods)  # a reference row searches BC's space
     missing = [m for m in learners if m in METHODS and not selection.space(m)]

@@ -13,11 +13,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from icil.data import Transitions
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
 
 if TYPE_CHECKING:
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
 
 # --------------------------------------------------------------------------- the held-out split

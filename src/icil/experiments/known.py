@@ -7,14 +7,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from icil.algorithms import METHODS, get_method
-from icil.envs.clinical import SUITE_NAME, get_clinical_suite
 from icil.errors import IcilError
 from icil.experiments.grid import Grid
 from icil.experiments.grid_fields import check_config_values
 from icil.experiments.suites import control_suite, pixel_suite, suite_kind
-from icil.pixel_suite import CAMERAS, PIXEL_TASKS
-from icil.suites import TASKS
+from icil.methods import METHODS, get_method
+from icil.suites.clinical import SUITE_NAME, get_clinical_suite
+from icil.suites.control import TASKS
+from icil.suites.pixels import CAMERAS, PIXEL_TASKS
 
 
 def check_known(grid: Grid) -> None:

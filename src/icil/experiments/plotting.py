@@ -55,7 +55,7 @@ def display_name(method: str) -> str:
 
 def method_order(methods: pd.Series) -> list[str]:
     """Registry order (the paper's), then anything else in order of appearance."""
-    from icil.algorithms import METHODS
+    from icil.methods import METHODS
 
     present = list(dict.fromkeys(methods))
     return [m for m in METHODS if m in present] + [m for m in present if m not in METHODS]

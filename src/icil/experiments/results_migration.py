@@ -38,7 +38,7 @@ from icil.experiments.results_table import COLUMNS
 from icil.experiments.search_space import Distribution, Selection
 from icil.experiments.sweep_files import CONFIGS_FILE
 from icil.io import LOCK_FILE, output_lock
-from icil.pixel_suite import PIXEL_TASKS
+from icil.suites.pixels import PIXEL_TASKS
 
 _SCHEMA1_ADDED_FIELDS: dict[str, tuple[tuple[str, Any], ...]] = {
     **dict.fromkeys(("edm", "edm-irm"), (("energy_weight", 1.0),)),
@@ -175,10 +175,10 @@ def _builtin_hashes(directory: Path, experiments: set[str]) -> Mapping:
 def _builtin_cells(directory: Path) -> Iterator[Cell]:
     """The cells of every built-in grid: quick or not, paper or selected, on its suites and on
     each suite alone, its calibrated variant read from each results root that holds the choice."""
-    from icil.envs.clinical import SUITE_NAME
     from icil.experiments.calibration import choice_reader
     from icil.experiments.grid import EXPERIMENTS, SUITE_GRIDS, load_grid
-    from icil.suites import TASKS
+    from icil.suites.clinical import SUITE_NAME
+    from icil.suites.control import TASKS
 
     roots = _choice_roots(directory) or [directory]
     suites = (None, *(([s]) for s in (*TASKS, *PIXEL_TASKS, SUITE_NAME)))

@@ -14,10 +14,10 @@ from typing import Any
 import pandas as pd
 
 from icil.errors import IcilError
+from icil.evaluation.metrics import INTERVAL_NAMES
 from icil.experiments.results_schema import check_schema, write_schema
 from icil.experiments.search_space import LABELS
 from icil.io import check_name, file_lock, stacked, write_csv
-from icil.metrics import INTERVAL_NAMES
 
 COLUMNS = (
     "experiment",

@@ -49,8 +49,9 @@ from icil.experiments.sweep_state import (
 )
 from icil.experiments.trained_configs import TRAINING_FOLDER
 from icil.io import output_lock
+from icil.runtime.backend import available_cores, cpu_shares
+from icil.runtime.workers import WorkerProcess
 from icil.version import code_version
-from icil.workers import WorkerProcess, available_cores, cpu_shares
 
 
 class CellOutput(NamedTuple):
@@ -117,10 +118,11 @@ Trained = tuple[list[dict[str, Any]], float, list[dict[str, Any]] | None, dict[s
 
 def _train_and_evaluate(cell: Cell, saved: Path | None) -> Trained:
     """Train ``cell``'s method on its suite's data and score it, whichever suite it is."""
-    from icil.algorithms import build_method, fit
-    from icil.algorithms.checkpoint import TrainingCheckpoint
-    from icil.algorithms.method import DataSpec
-    from icil.policy import from_fit
+    from icil.engine.checkpoint import TrainingCheckpoint
+    from icil.engine.training import fit
+    from icil.methods import build_method
+    from icil.methods.method import DataSpec
+    from icil.policy.trained import from_fit
 
     started = time.perf_counter()
     suite = experiment_suite(cell)

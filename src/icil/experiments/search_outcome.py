@@ -11,7 +11,7 @@ import pandas as pd
 
 if TYPE_CHECKING:
     from icil.experiments.cell import Cell
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
 
 @dataclass

@@ -90,7 +90,7 @@ def method_seed(seed: int, method: str) -> int:
 
 def parse_selection(table: Mapping[str, Any], source: str) -> Selection:
     """A ``[selection]`` table of the grid file ``source``, every key, method and config field checked."""
-    from icil.algorithms import METHODS
+    from icil.methods import METHODS
 
     where = f"{source}: [selection]"
     unknown = sorted(set(table) - set(_KEYS))
@@ -140,7 +140,7 @@ def _is_kind(value: Any, kind: type) -> bool:
 
 
 def _parse_space(method: str, fields: Any, where: str) -> Space:
-    from icil.algorithms import get_method
+    from icil.methods import get_method
 
     if not isinstance(fields, dict) or not fields:
         raise IcilError(

@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import pandas as pd
 
-from icil.algorithms.checkpoint import TrainingCheckpoint
-from icil.data import Transitions
+from icil.data.transitions import Transitions
+from icil.engine.checkpoint import TrainingCheckpoint
 from icil.errors import IcilError
 from icil.experiments.holdout import action_scores, pick, split_holdout
 from icil.experiments.search_outcome import ConfigFit, SearchOutcome, json_floats
@@ -36,8 +36,8 @@ from icil.experiments.trained_configs import (
 
 if TYPE_CHECKING:
     from icil.experiments.cell import Cell
-    from icil.policy import Policy
-    from icil.suites import ControlSuite
+    from icil.policy.trained import Policy
+    from icil.suites.control import ControlSuite
 
 TEST_ENV = "test"
 
@@ -62,7 +62,7 @@ def fit_search(
     finishes and a config found there is read back instead of trained: a cell stopped after
     some of its configs (an hour's work for ICIL) resumes from the next one, with the same numbers.
     The config in training keeps a training checkpoint there too, so it resumes from its last
-    save (``icil.algorithms.checkpoint``) rather than from its first update.
+    save (``icil.engine.checkpoint``) rather than from its first update.
     """
     started = time.perf_counter()
     selection = cell.selection
@@ -128,9 +128,10 @@ def train_config(
 ) -> ConfigFit:
     """One config, all runs in one ``fit``, scored on the training and held-out splits only;
     ``checkpoint`` as in ``fit``."""
-    from icil.algorithms import build_method, fit
-    from icil.algorithms.method import DataSpec
-    from icil.policy import from_fit
+    from icil.engine.training import fit
+    from icil.methods import build_method
+    from icil.methods.method import DataSpec
+    from icil.policy.trained import from_fit
 
     seeds = list(range(cell.runs))
     learner = build_method(cell.learner, DataSpec.of(train[0]), {**cell.method_overrides(), **overrides})
@@ -170,7 +171,7 @@ def evaluate_search(
     Without the oracle only the selected policy of each run is rolled out; with it every config
     is rolled out in every evaluation environment (the oracle needs each config's test return).
     """
-    from icil.evaluate import evaluate_policy
+    from icil.evaluation.control import evaluate_policy
 
     def evaluate(fit: ConfigFit, runs: Sequence[int]) -> pd.DataFrame:
         frame = evaluate_policy(
@@ -220,7 +221,7 @@ def _runs_of(policy: Policy, runs: Sequence[int]) -> Policy:
     """The policy of ``runs`` only (their parameters and seeds, so each meets its own test env)."""
     import jax
 
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
     index = np.asarray(runs)
     params = jax.tree.map(lambda x: x[index], policy.params)

@@ -22,22 +22,22 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 import numpy as np
 import pandas as pd
 
-from icil.data import Transitions
-from icil.envs.clinical import get_clinical_suite
+from icil.data.frames import FrameTransitions
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
+from icil.evaluation.metrics import INTERVAL_NAMES
 from icil.experiments import table2
 from icil.experiments.cell import COLUMN_REFERENCES
 from icil.experiments.search_outcome import SearchOutcome
 from icil.experiments.selection import fit_search, search_cell
-from icil.frame_data import FrameTransitions
-from icil.metrics import INTERVAL_NAMES
-from icil.pixel_suite import PIXEL_TASKS, PixelSuite
-from icil.suites import TASKS, ControlSuite, get_suite
+from icil.suites.clinical import get_clinical_suite
+from icil.suites.control import TASKS, ControlSuite, get_suite
+from icil.suites.pixels import PIXEL_TASKS, PixelSuite
 
 if TYPE_CHECKING:
-    from icil.envs.clinical import ClinicalCohorts, ClinicalSuite
     from icil.experiments.cell import Cell
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
+    from icil.suites.clinical import ClinicalCohorts, ClinicalSuite
 
 Row = dict[str, Any]
 
@@ -94,7 +94,7 @@ class ExperimentSuite(ABC):
 @functools.lru_cache(maxsize=256)
 def demonstrations(suite: ControlSuite, n_traj: int, run: int) -> Transitions:
     """Run ``run``'s demonstrations (cached: every method of a grid sees the same data)."""
-    from icil.collect import collect
+    from icil.suites.collect import collect
 
     return collect(suite, n_traj, seed=run)
 
@@ -103,7 +103,7 @@ CONTROL_REFERENCES = ("causal-only", "spurious-only")
 
 
 def control_suite(name: str, n_spurious: int, options: dict[str, Any]) -> Any:
-    """A control suite with a grid's suite options (those of ``icil.suites.get_suite``)."""
+    """A control suite with a grid's suite options (those of ``icil.suites.control.get_suite``)."""
     parameters = inspect.signature(get_suite).parameters
     unknown = sorted(set(options) - (set(parameters) - {"name", "n_spurious"}))
     if unknown:
@@ -143,7 +143,7 @@ class ControlExperiment(ExperimentSuite):
         return [demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
 
     def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
-        from icil.evaluate import evaluate_policy
+        from icil.evaluation.control import evaluate_policy
 
         return rollout_rows(evaluate_policy(policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes))
 
@@ -159,8 +159,8 @@ class ControlExperiment(ExperimentSuite):
 def frame_demonstrations(suite: PixelSuite, n_traj: int, run: int) -> FrameTransitions:
     """Run ``run``'s expert games through the training cameras (cached: a grid's methods share them;
     a run of 20 BeamRider games per camera holds about 0.7 GB of frames)."""
-    from icil.collect_frames import collect_frame_demonstrations
     from icil.experts.atari import load_atari_expert
+    from icil.suites.collect_frames import collect_frame_demonstrations
 
     expert = load_atari_expert(suite.name)
     return collect_frame_demonstrations(
@@ -200,7 +200,7 @@ class PixelExperiment(ExperimentSuite):
         return [frame_demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
 
     def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
-        from icil.evaluate_frames import evaluate_frame_policy
+        from icil.evaluation.frames import evaluate_frame_policy
 
         frame = evaluate_frame_policy(
             policy, self.suite, envs=cell.eval_envs, episodes=cell.episodes, saved=saved

@@ -96,7 +96,7 @@ class Sweep:
 
     def run_cells(self, on_cell: CellHook | None = None) -> list[Path]:
         """Run the pending cells into their tables (resumable); returns the tables."""
-        from icil.workers import available_cores
+        from icil.runtime.backend import available_cores
 
         with output_lock(self.out, wait=self.wait):
             return run_grid(

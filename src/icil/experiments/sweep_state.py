@@ -48,7 +48,7 @@ def saved_configs(out: Path, cell: Cell) -> int:
 def saved_training(out: Path, cell: Cell) -> tuple[str, int, int] | None:
     """Where a stopped sweep into ``out`` left ``cell``'s training in progress: the folder of its
     checkpoint (relative to the cell's), its phase index and the updates done in that phase."""
-    from icil.algorithms.checkpoint import PROGRESS_FILE, saved_progress
+    from icil.engine.checkpoint import PROGRESS_FILE, saved_progress
 
     folder = partial_folder(out, cell)
     for progress_file in sorted(folder.glob(f"**/{TRAINING_FOLDER}/{PROGRESS_FILE}")):

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from icil.data import Transitions
-from icil.envs.clinical import ClinicalCohorts, ClinicalSuite
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
+from icil.evaluation.metrics import action_matching, bootstrap_ci
 from icil.experiments.cell import COLUMN_REFERENCES
-from icil.metrics import action_matching, bootstrap_ci
-from icil.policy import Policy
+from icil.policy.trained import Policy
+from icil.suites.clinical import ClinicalCohorts, ClinicalSuite
 
 CLINICAL_SUITES = ("icu-hospitals",)
 CEILING = "clinician"

@@ -9,9 +9,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from icil.evaluation.metrics import INTERVAL_NAMES
 from icil.experiments.plotting import display_name, method_order, save_tight_layout
 from icil.experiments.report_tables import md_cell
-from icil.metrics import INTERVAL_NAMES
 
 METRICS = ("acc", "auc", "apr")
 

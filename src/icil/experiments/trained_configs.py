@@ -63,7 +63,7 @@ def load_config_fit(
 ) -> ConfigFit | None:
     """The config saved in ``folder`` by ``save_config_fit``; None where there is none, where the
     save is unfinished, or where it is another cell's or config's (then it is trained again)."""
-    from icil.policy import Policy
+    from icil.policy.trained import Policy
 
     if folder is None or not (folder / FIT_FILE).is_file():
         return None

@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+from icil.envs.rollout import RolloutResult
 from icil.envs.rotated import FRAME_SHAPE, STACK, AtariGames, AtariSettings, FrameStack
 from icil.errors import IcilError
 from icil.io import atomic_write
-from icil.rollout import RolloutResult
 
 SCHEMA_VERSION = 1
 WEIGHTS_FILE = "weights.npz"

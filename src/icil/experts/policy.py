@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from icil.envs.rollout import RolloutResult, run_episodes
 from icil.errors import IcilError
-from icil.rollout import RolloutResult, run_episodes
 
 SCHEMA_VERSION = 1
 """Version of the ``expert.json`` / ``weights.npz`` layout written and read by this module."""

@@ -40,7 +40,7 @@ from icil.envs.rotated import STACK, require_ale
 from icil.errors import IcilError
 from icil.experts.atari import ATARI_TASKS, CNNShape, save_atari_expert
 from icil.io import atomic_write
-from icil.workers import available_cores
+from icil.runtime.backend import available_cores
 
 CHECKPOINT_FILE = "checkpoint.npz"
 PROGRESS_FILE = "progress.json"

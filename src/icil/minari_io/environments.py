@@ -8,13 +8,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-from icil.dataset_store import Dataset
-from icil.envs.clinical import SUITE_NAME as CLINICAL_SUITE
-from icil.envs.registration import ENV_IDS, register_envs
+from icil.data.frames import FrameTransitions
+from icil.data.store import Dataset
 from icil.errors import IcilError
-from icil.frame_data import FrameTransitions
 from icil.minari_io.store import FILLED, manifest_entry
-from icil.suites import ControlSuite, get_suite, suite_from_json
+from icil.suites.clinical import SUITE_NAME as CLINICAL_SUITE
+from icil.suites.control import ControlSuite, get_suite, suite_from_json
+from icil.suites.registration import ENV_IDS, register_envs
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class GymEnvironments:
         """The environments, under the ``icil`` key's ``gymnasium``."""
         if self.suite is None:
             return None
-        from icil.evaluate import evaluation_seeds
+        from icil.evaluation.control import evaluation_seeds
 
         return {
             "id": ENV_IDS[self.suite.name],
@@ -115,7 +115,7 @@ _NO_ENVIRONMENT = {
     ),
     "clinical": (
         f"suite {CLINICAL_SUITE} has no gymnasium environment: its hospitals are icil's simulation of "
-        "ICU-Sepsis stays (icil.envs.clinical), with the spurious features of the clinicians' actions"
+        "ICU-Sepsis stays (icil.suites.clinical), with the spurious features of the clinicians' actions"
     ),
     "table": "a table of logged stays ({source}) has no gymnasium environment",
 }

@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from icil.data import Transitions
-from icil.dataset_store import save_dataset
+from icil.data.frames import FRAME_SHAPE, STACK, EpisodeFrames, FrameTransitions, save_frame_dataset
+from icil.data.store import save_dataset
+from icil.data.transitions import Transitions
 from icil.errors import IcilError, one_line
-from icil.frame_data import FRAME_SHAPE, STACK, EpisodeFrames, FrameTransitions, save_frame_dataset
 from icil.io import SAFE_NAME
 from icil.minari_io.environments import from_env_spec
 from icil.minari_io.store import FILLED, absolute_root, check_dataset_id, minari_package, minari_root
@@ -239,7 +239,7 @@ def _manifest(
     ids: Sequence[str], root: Path, names: tuple[str, ...], metadata: Sequence[Mapping[str, Any]]
 ) -> dict[str, Any]:
     """The source ids; the icil suite, the run and the collection too where every id shares them."""
-    from icil.collect import package_versions
+    from icil.suites.collect import package_versions
 
     manifest: dict[str, Any] = {
         "source": "minari",

@@ -14,11 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from icil.data import Transitions
-from icil.dataset_store import Dataset
-from icil.envs.clinical import SUITE_NAME as CLINICAL_SUITE
+from icil.data.frames import FRAME_SHAPE, STACK, FrameTransitions, load_any_dataset
+from icil.data.store import Dataset
+from icil.data.transitions import Transitions
 from icil.errors import IcilError
-from icil.frame_data import FRAME_SHAPE, STACK, FrameTransitions, load_any_dataset
 from icil.io import check_output_directory
 from icil.minari_io.environments import GymEnvironments
 from icil.minari_io.store import (
@@ -30,7 +29,8 @@ from icil.minari_io.store import (
     minari_package,
     minari_root,
 )
-from icil.suites import TASKS
+from icil.suites.clinical import SUITE_NAME as CLINICAL_SUITE
+from icil.suites.control import TASKS
 
 _NONE_WARNINGS = r"`(code_permalink|author|author_email|eval_env)` is set to None|env_spec is None"
 

@@ -1,0 +1,3 @@
+"""Trained policies: saving, loading and checking them (``trained``), predicting and exporting
+(``predict``).
+"""
