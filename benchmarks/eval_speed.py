@@ -43,11 +43,10 @@ def _train_policy(directory: Path) -> None:
     from icil.methods import build_method
     from icil.methods.method import DataSpec
     from icil.policy.trained import Policy
-    from icil.suites.collect import collect
     from icil.suites.control import get_suite
 
     suite = get_suite("lunarlander")
-    datasets = [collect(suite, n_traj=10, seed=seed) for seed in range(10)]
+    datasets = [suite.demonstrations(n_traj=10, seed=seed) for seed in range(10)]
     method = build_method("bc", DataSpec.of(datasets[0]), {})
     result = fit(method, datasets, seeds=list(range(10)))
     import jax

@@ -50,13 +50,14 @@ from icil.data.transitions import Transitions
 from icil.engine.batching import sample_batch, stack_runs
 from icil.engine.training import fit
 from icil.experiments.holdout import action_scores, split_holdout
-from icil.experiments.suites import control_suite, demonstrations
+from icil.experiments.suites import demonstrations
 from icil.io import atomic_write
 from icil.methods import build_method
 from icil.methods.icil import DYNAMICS_NETS, ICIL, apply_per_env, normalize_representation
 from icil.methods.method import DataSpec
 from icil.policy.trained import Policy
 from icil.runtime.backend import use_all_cores
+from icil.suites.suite import make_suite
 
 use_all_cores()  # one XLA CPU device per core, before JAX starts
 
@@ -113,7 +114,7 @@ class SearchedCell:
 
     def splits(self, runs: int) -> tuple[list[Transitions], list[Transitions]]:
         """Runs 0..runs-1: (training, held-out) as model selection split them (``fit_search``)."""
-        suite = control_suite("cartpole", self.n_spurious, {})
+        suite = make_suite("cartpole", n_spurious=self.n_spurious)
         pairs = [
             split_holdout(demonstrations(suite, self.n_traj, r), self.holdout, (self.seed, r))
             for r in range(runs)

@@ -104,18 +104,16 @@ def synthetic_cartpole(n: int = 2000, seed: int = 0) -> Transitions:
 
 
 def real_cartpole(n_traj: int, seed: int) -> Transitions:
-    from icil.suites.collect import collect
     from icil.suites.control import get_suite
 
-    return collect(get_suite("cartpole"), n_traj, seed)
+    return get_suite("cartpole").demonstrations(n_traj, seed)
 
 
 def real_beamrider(n_traj: int, seed: int, max_steps: int) -> Any:
     """Frame demonstrations of the shipped BeamRider expert, games cut at ``max_steps``."""
-    from icil.experiments.suites import frame_demonstrations
     from icil.suites.pixels import PixelSuite
 
-    return frame_demonstrations(PixelSuite("beamrider", max_steps=max_steps), n_traj, seed)
+    return PixelSuite("beamrider", max_steps=max_steps).demonstrations(n_traj, seed)
 
 
 COMPILE_STAGES = {

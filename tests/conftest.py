@@ -22,7 +22,6 @@ import pytest
 
 from icil.data.transitions import Transitions
 from icil.runtime.backend import use_all_cores
-from icil.suites.collect import collect
 from icil.suites.control import get_suite
 
 use_all_cores()  # one XLA CPU device per core, before JAX starts
@@ -36,4 +35,4 @@ def cartpole_suite():
 @pytest.fixture(scope="session")
 def cartpole_data(cartpole_suite) -> Transitions:
     """Two expert trajectories from each CartPole training environment."""
-    return collect(cartpole_suite, n_traj=2, seed=0)
+    return cartpole_suite.demonstrations(n_traj=2, seed=0)

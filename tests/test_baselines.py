@@ -27,7 +27,6 @@ from icil.methods.valuedice import (
     orthogonal_regularization,
 )
 from icil.policy.trained import Policy, from_fit
-from icil.suites.collect import collect
 from icil.suites.control import get_suite
 
 BASELINES = ["bc", "bc-irm", "rcal", "rcal-irm", "edm", "edm-irm", "valuedice", "valuedice-irm"]
@@ -328,7 +327,7 @@ def test_valuedice_nu_tells_expert_actions_apart_on_cartpole():
     the features the expert acts on: its implied policy argmin_a nu(x, a) stalls at 0.80-0.82
     accuracy (seeds 0, 1; ``normalize_states=False``) and the actor follows it. With the official
     expert-moment normalisation (``normalize_states=True``) it reaches 0.92-0.93 in these 500 updates."""
-    data = collect(get_suite("cartpole"), n_traj=2, seed=0)
+    data = get_suite("cartpole").demonstrations(n_traj=2, seed=0)
     method = build_method("valuedice", DataSpec.of(data), {"steps": 500, "normalize_states": True})
     state = jax.tree.map(lambda x: x[0], fit(method, [data], [0], chunk_steps=500).state)
     params = method.policy_params(state)  # the policy carries the expert moments and applies them

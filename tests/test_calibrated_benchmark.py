@@ -21,7 +21,6 @@ from icil.experiments.runner import run_grid
 from icil.experiments.selection import search_cell
 from icil.experiments.suites import ControlExperiment, demonstrations
 from icil.experiments.variant_rule import Variant
-from icil.suites.collect import collect
 from icil.suites.control import ControlSuite, TestLaw, get_suite, suite_from_json
 
 LAWS = (
@@ -152,7 +151,7 @@ def test_the_reference_rows_train_and_roll_out_on_their_columns(tmp_path):
         "spurious",
         4,
     )
-    full = collect(get_suite("cartpole"), 1, seed=0)
+    full = get_suite("cartpole").demonstrations(1, seed=0)
     np.testing.assert_array_equal(demonstrations(causal, 1, 0).obs, full.obs[:, :4])
     (table,) = run_grid(grid, tmp_path / "out", jobs=1)
     rows = pd.read_csv(table)

@@ -13,7 +13,6 @@ from icil.experiments import table2
 from icil.experiments.grid import load_grid
 from icil.experiments.results_table import ALL_COLUMNS
 from icil.experiments.suites import (
-    SUITE_KINDS,
     ClinicalExperiment,
     ControlExperiment,
     ExperimentSuite,
@@ -26,6 +25,7 @@ from icil.methods.method import DataSpec
 from icil.policy.trained import from_fit
 from icil.suites.control import TASKS
 from icil.suites.pixels import PIXEL_TASKS
+from icil.suites.suite import SUITE_FAMILIES
 
 
 def cell_of(experiment: str, method: str, **changes):
@@ -44,8 +44,8 @@ def clinical_cell():
 
 
 def test_every_suite_a_grid_names_has_one_interface_and_an_unknown_one_is_refused_in_one_line():
-    assert set(SUITE_KINDS) == {*TASKS, *PIXEL_TASKS, *table2.CLINICAL_SUITES}
-    assert all(issubclass(kind, ExperimentSuite) for kind in SUITE_KINDS.values())
+    assert set(SUITE_FAMILIES) == {*TASKS, *PIXEL_TASKS, *table2.CLINICAL_SUITES}
+    assert all(issubclass(suite_kind(name), ExperimentSuite) for name in SUITE_FAMILIES)
     with pytest.raises(IcilError, match="unknown suite 'pong'; choose one of: cartpole") as error:
         suite_kind("pong")
     assert "\n" not in str(error.value)

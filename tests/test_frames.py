@@ -374,7 +374,6 @@ def test_collect_cuts_a_pixel_suites_games_at_its_max_steps_as_a_grid_does(tmp_p
     """``icil.collect`` records the games a grid's cell trains on: the suite's ``max_steps`` cuts
     both (the manifest records it, so whole games would not be the dataset it describes)."""
     import icil
-    from icil.experiments.suites import frame_demonstrations
     from icil.experts import atari
     from icil.experts.atari import CNNShape, init_params, save_atari_expert
     from icil.suites.pixels import PixelSuite
@@ -389,7 +388,7 @@ def test_collect_cuts_a_pixel_suites_games_at_its_max_steps_as_a_grid_does(tmp_p
     # one game per camera, cut by the frame limit (20 agent steps, the reset's no-ops included)
     assert collected.truncated.sum() == 2 and not collected.terminated.any()
     assert 0 < collected.env_counts().max() <= 20
-    in_a_grid = frame_demonstrations.__wrapped__(suite, 1, 2)  # uncached: not another expert's games
+    in_a_grid = suite.demonstrations(1, 2)  # a grid's cell trains on these
     np.testing.assert_array_equal(collected.frames, in_a_grid.frames)
     for name, array in in_a_grid.row_arrays().items():
         np.testing.assert_array_equal(getattr(collected, name), array, err_msg=name)

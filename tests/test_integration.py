@@ -7,15 +7,14 @@ from icil.evaluation.control import action_match_table, evaluate_policy
 from icil.methods import build_method
 from icil.methods.method import DataSpec
 from icil.policy.trained import Policy, from_fit
-from icil.suites.collect import collect
 from in_process import run_icil, run_icil_process
 
 
 def test_collection_is_reproducible_and_well_formed(cartpole_suite, cartpole_data):
-    again = collect(cartpole_suite, n_traj=2, seed=0)
+    again = cartpole_suite.demonstrations(n_traj=2, seed=0)
     for name, value in cartpole_data.arrays().items():
         np.testing.assert_array_equal(getattr(again, name), value)
-    other = collect(cartpole_suite, n_traj=2, seed=1)
+    other = cartpole_suite.demonstrations(n_traj=2, seed=1)
     assert not np.array_equal(other.obs[:10], cartpole_data.obs[:10])
     assert cartpole_data.env_counts().tolist() == [1000, 1000]  # the expert balances 500 steps
     # next_obs is the observation one step later within each episode
@@ -28,7 +27,7 @@ def test_collection_is_reproducible_and_well_formed(cartpole_suite, cartpole_dat
 
 
 def test_nested_datasets(cartpole_suite, cartpole_data):
-    one = collect(cartpole_suite, n_traj=1, seed=0)
+    one = cartpole_suite.demonstrations(n_traj=1, seed=0)
     first = cartpole_data.select(cartpole_data.episode_ids == 0)
     np.testing.assert_array_equal(one.actions, first.actions)
 
@@ -36,7 +35,7 @@ def test_nested_datasets(cartpole_suite, cartpole_data):
 def test_official_stride_buffer(cartpole_data):
     from icil.suites.control import get_suite
 
-    data = collect(get_suite("cartpole", protocol="official"), n_traj=1, seed=0)
+    data = get_suite("cartpole", protocol="official").demonstrations(n_traj=1, seed=0)
     assert data.env_counts().tolist() == [99, 99]  # range(500 - 5 - 1) every 5th step
     assert not data.terminated.any()
 

@@ -24,7 +24,6 @@ from icil.methods.train_state import ImitationRisk
 from icil.methods.vrex import VREx
 from icil.policy.predict import export_policy, load_exported
 from icil.policy.trained import Policy, from_fit
-from icil.suites.collect import collect
 from test_baselines import separable_data
 
 MIXINS = {"bc-vrex": VREx, "bc-groupdro": GroupDRO, "bc-coral": CORAL}
@@ -336,7 +335,7 @@ def test_method_trains_saves_loads_evaluates_and_exports_on_cartpole(
 
 @pytest.mark.slow  # 3 methods x 10k updates on 20 trajectories per environment, then 20 games each
 def test_the_methods_fit_their_training_data_on_cartpole(cartpole_suite):
-    data = collect(cartpole_suite, n_traj=20, seed=0)
+    data = cartpole_suite.demonstrations(n_traj=20, seed=0)
     scores = {}
     for name in MIXINS:
         method = build_method(name, DataSpec.of(data), {"steps": 10_000})

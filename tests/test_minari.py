@@ -21,7 +21,6 @@ from icil.data.transitions import Transitions
 from icil.errors import IcilError
 from icil.minari_io.from_minari import import_minari
 from icil.minari_io.to_minari import export_minari
-from icil.suites.collect import collect
 from icil.suites.control import get_suite
 from in_process import run_icil
 
@@ -74,13 +73,13 @@ def test_collected_cartpole_has_rewards_and_truncations(cartpole_data):
 
 
 def test_a_terminated_episode_is_not_truncated():
-    data = collect(get_suite("acrobot"), n_traj=1, seed=0)  # the expert swings up in ~80 steps
+    data = get_suite("acrobot").demonstrations(n_traj=1, seed=0)  # the expert swings up in ~80 steps
     assert data.terminated.sum() == 2 and not data.truncated.any()  # one episode per environment
     np.testing.assert_array_equal(data.rewards, np.where(data.terminated, 0.0, -1.0))  # 0 at the goal
 
 
 def test_rewards_are_summed_over_the_stride():
-    data = collect(get_suite("acrobot", stride=3), n_traj=1, seed=0)
+    data = get_suite("acrobot", stride=3).demonstrations(n_traj=1, seed=0)
     np.testing.assert_array_equal(
         data.rewards, np.where(data.terminated, -2.0, -3.0)
     )  # -1, -1, 0 at the goal

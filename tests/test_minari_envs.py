@@ -28,7 +28,7 @@ from icil.evaluation.control import evaluate_act, evaluation_seeds
 from icil.minari_io.from_minari import import_minari
 from icil.minari_io.to_minari import export_minari, export_to_minari
 from icil.policy.trained import Policy
-from icil.suites.collect import collect, collect_to_dir
+from icil.suites.collect import collect_to_dir
 from icil.suites.control import get_suite
 from icil.suites.pixels import PixelSuite
 from icil.suites.registration import ENV_IDS
@@ -75,7 +75,7 @@ def test_every_control_suite_recovers_its_training_and_test_environment(name, tm
     if name == "lunarlander":
         pytest.importorskip("Box2D")
     suite = get_suite(name, **OPTIONS[name])
-    data = collect(suite, n_traj=1, seed=0, expert=random_policy(suite.n_actions, 0))
+    data = suite.demonstrations(n_traj=1, seed=0, expert=random_policy(suite.n_actions, 0))
     manifest = {"suite": suite.to_json(), "environments": {e.name: e.to_json() for e in suite.train_envs()}}
     ids = export_minari(save_dataset(tmp_path / "ds", data, manifest), f"icil/{name}", root, run_seed=3)
     for index, dataset_id in enumerate(ids):

@@ -19,9 +19,9 @@ from icil.envs.pool import EnvBank
 from icil.envs.rollout import record_episodes
 from icil.errors import IcilError
 from icil.experiments.grid import EXPERIMENTS
-from icil.experiments.suites import SUITE_KINDS
 from icil.methods import METHODS
 from icil.suites.control import TASKS
+from icil.suites.suite import SUITE_FAMILIES
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
@@ -53,14 +53,14 @@ def test_version_prints_the_installed_version():
 def test_the_help_texts_spell_out_the_registries():
     assert listed(help_texts.METHOD_NAMES) == list(METHODS)
     assert listed(help_texts.CONTROL_SUITES) == list(TASKS)
-    assert listed(help_texts.GRID_SUITES) == list(SUITE_KINDS)
+    assert listed(help_texts.GRID_SUITES) == list(SUITE_FAMILIES)
 
 
 def test_train_and_reproduce_help_list_every_method_experiment_and_suite():
     assert set(METHODS) <= names_in(help_text("train"))
     reproduce = help_text("reproduce")
     assert set(EXPERIMENTS) <= names_in(reproduce)  # table2 itself, not only table2-paper
-    assert set(METHODS) | set(SUITE_KINDS) <= names_in(reproduce)
+    assert set(METHODS) | set(SUITE_FAMILIES) <= names_in(reproduce)
     for command in ("collect", "evaluate"):
         assert set(TASKS) <= names_in(help_text(command)), command
     assert set(TASKS) <= names_in(help_text("experts", "train"))

@@ -21,11 +21,10 @@ use_all_cores()
 from icil.methods import build_method
 from icil.engine.training import fit
 from icil.methods.method import DataSpec
-from icil.suites.collect import collect
 from icil.suites.control import get_suite
 
 runs = int(sys.argv[1])
-data = [collect(get_suite("cartpole"), 1, seed=r) for r in range(runs)]
+data = [get_suite("cartpole").demonstrations(1, seed=r) for r in range(runs)]
 method = build_method("bc", DataSpec.of(data[0]), {"steps": 60})
 result = fit(method, data, list(range(runs)), chunk_steps=20)
 leaves = jax.tree.leaves(method.policy_params(result.state))

@@ -62,12 +62,11 @@ from icil.methods import build_method
 from icil.engine.training import fit
 from icil.methods.method import DataSpec
 from icil.engine.checkpoint import TrainingCheckpoint
-from icil.suites.collect import collect
 from icil.suites.control import get_suite
 from icil.runtime.workers import serve
 
 def train(folder):
-    data = collect(get_suite("cartpole"), n_traj=1, seed=0)
+    data = get_suite("cartpole").demonstrations(n_traj=1, seed=0)
     bc = build_method("bc", DataSpec.of(data), {"steps": 10**8})
     chunks = Path(folder) / "chunks"
     fit(bc, [data], [0], chunk_steps=50, checkpoint=TrainingCheckpoint(Path(folder) / "training", every_s=3600),

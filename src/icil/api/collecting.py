@@ -17,8 +17,8 @@ if TYPE_CHECKING:
 
     from icil.data.frames import FrameTransitions
     from icil.data.store import Dataset
-    from icil.suites.control import ControlSuite
     from icil.suites.pixels import PixelSuite
+    from icil.suites.suite import Suite
 
 IN_MEMORY = Path("<memory>")
 """``Dataset.path`` of demonstrations collected without ``out`` (as ``Transitions.source``)."""
@@ -26,7 +26,7 @@ PIXEL_SUITES = ("beamrider",)
 
 
 def collect(
-    suite: str | ControlSuite | PixelSuite,
+    suite: str | Suite,
     n_traj: int,
     seed: int = 0,
     *,
@@ -66,7 +66,7 @@ def collect(
     check_seed(seed)
     check_at_least(n_traj, "--n-traj")
     chosen = _collection_suite(suite, suite_options)
-    if chosen.name in PIXEL_SUITES:
+    if chosen.family == "pixels":
         transitions, manifest = _record_games(chosen, n_traj, seed, console)
         save = save_frame_dataset
     else:
@@ -83,23 +83,21 @@ def collect(
     return Dataset(transitions, saved, out)
 
 
-def _collection_suite(
-    suite: str | ControlSuite | PixelSuite, options: Mapping[str, Any]
-) -> ControlSuite | PixelSuite:
-    """The suite object of ``suite``; options only go with a control suite's name."""
+def _collection_suite(suite: str | Suite, options: Mapping[str, Any]) -> Suite:
+    """The suite object of ``suite``; options only go with a suite's name."""
+    from icil.suites.suite import make_suite
+
     if not isinstance(suite, str):
         if options:
             raise IcilError(f"suite options ({', '.join(options)}) go with a suite name, not a suite object")
         return suite
-    if suite in PIXEL_SUITES:
-        from icil.suites.pixels import PixelSuite
-
-        if options:
-            raise IcilError(f"suite {suite} takes no options, got {', '.join(options)}")
-        return PixelSuite(suite)
-    from icil.suites.control import get_suite
-
-    return get_suite(suite, **options)
+    chosen = make_suite(suite, **options)
+    if chosen.family == "clinical":
+        raise IcilError(
+            f"suite {suite} has no expert to record: its cohorts come from "
+            f"icil.suites.suite.make_suite('{suite}').cohorts(seed), and its grids from icil reproduce table2"
+        )
+    return chosen
 
 
 def _record_games(

@@ -26,7 +26,6 @@ from icil.io import atomic_write, check_output_directory, resolve_inside, write_
 from icil.methods import build_method, get_method
 from icil.methods.method import DataSpec
 from icil.policy.trained import from_fit
-from icil.suites.collect import collect
 from icil.suites.control import get_suite
 
 DEMO_METHODS = ("bc", "icil")
@@ -54,7 +53,7 @@ def run_demo(
     suite = get_suite("cartpole")
     run_seeds = list(range(seeds))
     with console.status(f"collecting {n_traj} expert trajectories per training environment for {seeds} runs"):
-        datasets = [collect(suite, n_traj, seed) for seed in run_seeds]
+        datasets = [suite.demonstrations(n_traj, seed) for seed in run_seeds]
     console.print(
         f"demonstrations: {len(datasets[0])} transitions per run ({time.perf_counter() - started:.1f} s)"
     )

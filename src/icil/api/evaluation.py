@@ -20,8 +20,7 @@ if TYPE_CHECKING:
 
     from icil.data.store import Dataset
     from icil.policy.trained import Policy
-    from icil.suites.control import ControlSuite
-    from icil.suites.pixels import PixelSuite
+    from icil.suites.suite import Suite
 
 
 @dataclass(frozen=True)
@@ -49,7 +48,7 @@ class Evaluation:
 
 def evaluate(
     policy: Policy | str | Path,
-    suite: str | ControlSuite | PixelSuite | None = None,
+    suite: str | Suite | None = None,
     envs: Sequence[str] = ("train0", "test"),
     episodes: int = 300,
     *,
@@ -88,8 +87,6 @@ def evaluate(
     loaded = loaded_policy(policy)
     if data is not None:
         evaluation = _action_matching(loaded, data)
-    elif loaded.method.spec.is_frames:
-        evaluation = _frame_returns(loaded, suite, env_names, episodes, console)
     else:
         evaluation = _returns(loaded, suite, env_names, episodes, console)
     if target is not None:
@@ -98,26 +95,22 @@ def evaluate(
 
 
 def _returns(
-    policy: Policy,
-    suite: str | ControlSuite | PixelSuite | None,
-    env_names: list[str],
-    episodes: int,
-    console: Console | None,
+    policy: Policy, suite: str | Suite | None, env_names: list[str], episodes: int, console: Console | None
 ) -> Evaluation:
-    from icil.evaluation.control import evaluate_policy
+    from icil.evaluation.rollouts import evaluate_returns
 
     chosen = _evaluation_suite(policy, suite)
-    policy.check_suite(chosen)
-    for name in env_names:
-        chosen.env(name, seed=0)  # an unknown environment fails before any rollout
-    with status(console, f"evaluating {policy.n_runs} run(s) x {episodes} episodes"):
-        rows = evaluate_policy(policy, chosen, envs=env_names, episodes=episodes)
+    if chosen.family == "control":
+        policy.check_suite(chosen)  # a pixel suite's description holds only its name and game length
+    what = "games per camera" if chosen.family == "pixels" else "episodes"
+    with status(console, f"evaluating {policy.n_runs} run(s) x {episodes} {what}"):
+        rows = evaluate_returns(policy, chosen, env_names, episodes)
     return Evaluation(rows, policy.method.name, chosen.name, "returns")
 
 
-def _evaluation_suite(policy: Policy, suite: str | ControlSuite | PixelSuite | None) -> ControlSuite:
+def _evaluation_suite(policy: Policy, suite: str | Suite | None) -> Suite:
     """The suite the policy was trained on (``suite`` must agree), or ``suite`` where none is recorded."""
-    from icil.suites.control import get_suite, suite_from_json
+    from icil.suites.suite import make_suite, suite_from_json
 
     if suite is not None and not isinstance(suite, str):
         return suite  # its options are checked against the recorded ones by check_suite
@@ -128,28 +121,8 @@ def _evaluation_suite(policy: Policy, suite: str | ControlSuite | PixelSuite | N
             raise IcilError(f"{policy.source} was trained on suite {chosen.name}, not {suite}")
         return chosen
     if suite is not None:
-        return get_suite(suite)
+        return make_suite(suite)
     raise IcilError(f"{policy.source} records no suite; pass --suite")
-
-
-def _frame_returns(
-    policy: Policy,
-    suite: str | ControlSuite | PixelSuite | None,
-    env_names: list[str],
-    episodes: int,
-    console: Console | None,
-) -> Evaluation:
-    from icil.evaluation.frames import evaluate_frame_policy
-    from icil.suites.pixels import PixelSuite
-
-    given = suite if suite is None or isinstance(suite, str) else suite.name
-    name = (policy.info.get("suite") or {}).get("name", given)
-    if name is None or (given is not None and given != name):
-        raise IcilError(f"{policy.source} was trained on suite {name}; pass --suite {name} or leave it out")
-    chosen = suite if isinstance(suite, PixelSuite) else PixelSuite(name)
-    with status(console, f"evaluating {policy.n_runs} run(s) x {episodes} games per camera"):
-        rows = evaluate_frame_policy(policy, chosen, envs=env_names, episodes=episodes)
-    return Evaluation(rows, policy.method.name, chosen.name, "returns")
 
 
 def _action_matching(policy: Policy, data: Dataset | str | Path) -> Evaluation:

@@ -10,11 +10,9 @@ from typing import Any
 from icil.errors import IcilError
 from icil.experiments.grid import Grid
 from icil.experiments.grid_fields import check_config_values
-from icil.experiments.suites import control_suite, pixel_suite, suite_kind
+from icil.experiments.suites import suite_kind
 from icil.methods import METHODS, get_method
-from icil.suites.clinical import SUITE_NAME, get_clinical_suite
-from icil.suites.control import TASKS
-from icil.suites.pixels import CAMERAS, PIXEL_TASKS
+from icil.suites.suite import make_suite, suite_family
 
 
 def check_known(grid: Grid) -> None:
@@ -85,24 +83,12 @@ def _suite_env_names(
 ) -> tuple[str, ...]:
     """The environments of ``suite`` (building it with every k, N and set of suite options checks
     those too); every variant must have the same ones."""
-    if suite == SUITE_NAME:
-        built = [
-            get_clinical_suite(n_patients=n, n_spurious=k, **options)
-            for options in option_sets
-            for k in n_spurious
-            for n in n_traj
-        ]
-        names = {s.env_names for s in built}
-    elif suite in TASKS:
-        built = [control_suite(suite, k, options) for options in option_sets for k in n_spurious]
-        names = {s.env_names for s in built}
-    elif suite in PIXEL_TASKS:
-        for options in option_sets:
-            pixel_suite(suite, options)
-        names = {tuple(CAMERAS)}
-    else:
-        known = [*TASKS, *PIXEL_TASKS, SUITE_NAME]
-        raise IcilError(f"unknown suite '{suite}'; choose one of: {', '.join(known)}")
+    family = suite_family(suite)
+    sizes: list[dict[str, int]] = [{}] if family == "pixels" else [{"n_spurious": k} for k in n_spurious]
+    if family == "clinical":
+        sizes = [{**size, "n_patients": n} for size in sizes for n in n_traj]
+    built = [make_suite(suite, **size, **options) for options in option_sets for size in sizes]
+    names = {s.env_names for s in built}
     if len(names) > 1:
         raise IcilError(f"the variants of suite {suite} have different environments: {sorted(names)}")
     return next(iter(names))

@@ -11,8 +11,6 @@ columns, in training and in evaluation.
 from __future__ import annotations
 
 import functools
-import inspect
-import json
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -30,9 +28,9 @@ from icil.experiments import table2
 from icil.experiments.cell import COLUMN_REFERENCES
 from icil.experiments.search_outcome import SearchOutcome
 from icil.experiments.selection import fit_search, search_cell
-from icil.suites.clinical import get_clinical_suite
-from icil.suites.control import TASKS, ControlSuite, get_suite
-from icil.suites.pixels import PIXEL_TASKS, PixelSuite
+from icil.suites.control import ControlSuite
+from icil.suites.pixels import PixelSuite
+from icil.suites.suite import Suite, make_suite, suite_family
 
 if TYPE_CHECKING:
     from icil.experiments.cell import Cell
@@ -91,31 +89,24 @@ class ExperimentSuite(ABC):
         raise IcilError(f"model selection runs on the control suites; {cell.suite} is {self.kind}")
 
 
-@functools.lru_cache(maxsize=256)
-def demonstrations(suite: ControlSuite, n_traj: int, run: int) -> Transitions:
-    """Run ``run``'s demonstrations (cached: every method of a grid sees the same data)."""
-    from icil.suites.collect import collect
+def demonstrations(suite: Suite, n_traj: int, run: int) -> Transitions | FrameTransitions:
+    """Run ``run``'s demonstrations, cached: every method of a grid sees the same data."""
+    cached = _frame_demonstrations if suite.family == "pixels" else _vector_demonstrations
+    return cached(suite, n_traj, run)
 
-    return collect(suite, n_traj, seed=run)
+
+@functools.lru_cache(maxsize=256)
+def _vector_demonstrations(suite: Suite, n_traj: int, run: int) -> Transitions:
+    return suite.demonstrations(n_traj, seed=run)
+
+
+@functools.lru_cache(maxsize=8)
+def _frame_demonstrations(suite: Suite, n_traj: int, run: int) -> FrameTransitions:
+    """Fewer kept: a run of 20 BeamRider games per camera holds about 0.7 GB of frames."""
+    return suite.demonstrations(n_traj, seed=run)
 
 
 CONTROL_REFERENCES = ("causal-only", "spurious-only")
-
-
-def control_suite(name: str, n_spurious: int, options: dict[str, Any]) -> Any:
-    """A control suite with a grid's suite options (those of ``icil.suites.control.get_suite``)."""
-    parameters = inspect.signature(get_suite).parameters
-    unknown = sorted(set(options) - (set(parameters) - {"name", "n_spurious"}))
-    if unknown:
-        raise IcilError(
-            f"suite {name}: unknown suite option(s) {unknown}; a control suite takes "
-            "include_id, stride, protocol, test_factors, noise_std, copied, train_factors and test_laws"
-        )
-    for key, value in options.items():  # a list where one value belongs fails in the suite's comparisons
-        takes_list = "Sequence" in str(parameters[key].annotation)
-        if isinstance(value, list | tuple | dict) and not takes_list:
-            raise IcilError(f"suite {name}: suite option '{key}' takes one value, got {json.dumps(value)}")
-    return get_suite(name, n_spurious=n_spurious, **options)
 
 
 @dataclass(frozen=True)
@@ -134,7 +125,7 @@ class ControlExperiment(ExperimentSuite):
         options = dict(cell.suite_options)
         if cell.method in CONTROL_REFERENCES:
             options["columns"] = COLUMN_REFERENCES[cell.method]
-        return cls(control_suite(cell.suite, cell.n_spurious, options))
+        return cls(make_suite(cell.suite, n_spurious=cell.n_spurious, **options))
 
     def to_json(self) -> dict[str, Any]:
         return self.suite.to_json()
@@ -155,32 +146,6 @@ class ControlExperiment(ExperimentSuite):
         return Searched(rollout_rows(outcome.rows), outcome, collected + outcome.train_s)
 
 
-@functools.lru_cache(maxsize=8)
-def frame_demonstrations(suite: PixelSuite, n_traj: int, run: int) -> FrameTransitions:
-    """Run ``run``'s expert games through the training cameras (cached: a grid's methods share them;
-    a run of 20 BeamRider games per camera holds about 0.7 GB of frames)."""
-    from icil.experts.atari import load_atari_expert
-    from icil.suites.collect_frames import collect_frame_demonstrations
-
-    expert = load_atari_expert(suite.name)
-    return collect_frame_demonstrations(
-        expert.act,
-        suite.game_settings(expert.settings),
-        suite.train_cameras,
-        n_traj,
-        seed=run,
-        n_actions=suite.n_actions,
-    )
-
-
-def pixel_suite(name: str, options: dict[str, Any]) -> Any:
-    """A pixel suite with a grid's suite options (``max_steps``)."""
-    unknown = sorted(set(options) - {"max_steps"})
-    if unknown:
-        raise IcilError(f"suite {name}: unknown suite option(s) {unknown}; a pixel suite takes max_steps")
-    return PixelSuite(name, **options)
-
-
 @dataclass(frozen=True)
 class PixelExperiment(ExperimentSuite):
     """A pixel suite (BeamRider through a turned camera): demonstrations of its CNN expert per run,
@@ -191,13 +156,13 @@ class PixelExperiment(ExperimentSuite):
 
     @classmethod
     def of(cls, cell: Cell) -> PixelExperiment:
-        return cls(pixel_suite(cell.suite, dict(cell.suite_options)))
+        return cls(make_suite(cell.suite, **dict(cell.suite_options)))
 
     def to_json(self) -> dict[str, Any]:
         return self.suite.to_json()
 
     def training_data(self, cell: Cell) -> list[FrameTransitions]:
-        return [frame_demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
+        return [demonstrations(self.suite, cell.n_traj, run) for run in range(cell.runs)]
 
     def evaluate(self, policy: Policy, cell: Cell, saved: Path | None = None) -> list[Row]:
         from icil.evaluation.frames import evaluate_frame_policy
@@ -237,7 +202,7 @@ class ClinicalExperiment(ExperimentSuite):
     @classmethod
     def of(cls, cell: Cell) -> ClinicalExperiment:
         options = dict(cell.suite_options)
-        return cls(get_clinical_suite(n_patients=cell.n_traj, n_spurious=cell.n_spurious, **options))
+        return cls(make_suite(cell.suite, n_patients=cell.n_traj, n_spurious=cell.n_spurious, **options))
 
     def to_json(self) -> dict[str, Any]:
         return self.suite.to_json()
@@ -300,19 +265,17 @@ def clinical_rows(rows: list[Row]) -> list[Row]:
     ]
 
 
-SUITE_KINDS: dict[str, type[ExperimentSuite]] = {
-    **dict.fromkeys(TASKS, ControlExperiment),
-    **dict.fromkeys(PIXEL_TASKS, PixelExperiment),
-    **dict.fromkeys(table2.CLINICAL_SUITES, ClinicalExperiment),
+EXPERIMENT_KINDS: dict[str, type[ExperimentSuite]] = {
+    "control": ControlExperiment,
+    "pixels": PixelExperiment,
+    "clinical": ClinicalExperiment,
 }
-"""The experiment interface of every suite a grid may name."""
+"""The experiment interface of each suite family."""
 
 
 def suite_kind(name: str) -> type[ExperimentSuite]:
     """The interface class of the suite called ``name`` (its ``supports_selection``, ``reference_methods``)."""
-    if name not in SUITE_KINDS:
-        raise IcilError(f"unknown suite '{name}'; choose one of: {', '.join(SUITE_KINDS)}")
-    return SUITE_KINDS[name]
+    return EXPERIMENT_KINDS[suite_family(name)]
 
 
 def experiment_suite(cell: Cell) -> ExperimentSuite:

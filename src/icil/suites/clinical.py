@@ -34,9 +34,9 @@ the history construction of :func:`icil.data.tabular.history.history_observation
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -84,6 +84,7 @@ class ClinicalSuite:
     test_p: float = 0.8
     action: str = "vasopressor"
     spurious_mechanism: str = "complement"
+    family: ClassVar[str] = "clinical"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train_p", tuple(float(p) for p in np.atleast_1d(self.train_p)))
@@ -121,6 +122,10 @@ class ClinicalSuite:
     @property
     def test_env_name(self) -> str:
         return f"hospital-{len(self.train_p) + 1}"
+
+    @property
+    def test_env_names(self) -> tuple[str, ...]:
+        return (self.test_env_name,)
 
     @property
     def env_names(self) -> tuple[str, ...]:
@@ -166,14 +171,28 @@ class ClinicalSuite:
         """The training hospitals pooled (env ids 0, 1, ...), the test hospital, and the clinicians'
         action probabilities for each test transition. The same seed gives the same cohorts."""
         mdp = load_sepsis_mdp()
-        train_parts = []
-        for index, name in enumerate(self.train_env_names):
-            transitions, _ = self._hospital(mdp, seed, index, name, self.train_env_names)
-            train_parts.append(transitions)
+        train = self._training_hospitals(mdp, seed)
         test, probabilities = self._hospital(
             mdp, seed, len(self.train_p), self.test_env_name, (self.test_env_name,)
         )
-        return ClinicalCohorts(Transitions.concatenate(train_parts), test, probabilities)
+        return ClinicalCohorts(train, test, probabilities)
+
+    def demonstrations(self, n_traj: int, seed: int) -> Transitions:
+        """The clinicians' stays in the training hospitals of ``seed``'s cohorts, ``n_traj``
+        patients per hospital (``cohorts(seed).train`` where ``n_traj`` is ``n_patients``)."""
+        suite = self if n_traj == self.n_patients else replace(self, n_patients=n_traj)
+        return suite._training_hospitals(load_sepsis_mdp(), seed)
+
+    def _training_hospitals(self, mdp: SepsisMDP, seed: int) -> Transitions:
+        parts = [
+            self._hospital(mdp, seed, index, name, self.train_env_names)[0]
+            for index, name in enumerate(self.train_env_names)
+        ]
+        return Transitions.concatenate(parts)
+
+    def normalize(self, returns: np.ndarray | float) -> np.ndarray | float:
+        """Refused: the hospitals are scored by action matching, there are no returns."""
+        raise IcilError(f"suite {self.name} is scored by action matching (ACC, AUC, APR); it has no returns")
 
     def clinician_probabilities(self, states: np.ndarray) -> np.ndarray:
         """The clinicians' distribution over this suite's actions in ``states``: ``(n, n_actions)``."""

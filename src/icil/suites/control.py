@@ -17,12 +17,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from icil.data.transitions import Transitions
+from icil.envs.rollout import ActFn, Trajectory, record_episodes
 from icil.envs.spurious import COLUMN_SETS, SpuriousFeatures
 from icil.errors import IcilError
+from icil.experts import load_expert
 from icil.io import check_name
 
 PROTOCOLS = ("paper", "official")
@@ -49,6 +52,9 @@ TASKS: dict[str, TaskInfo] = {
     "lunarlander": TaskInfo("LunarLander-v3", 8, 4, random_return=-183.55, expert_return=255.81),
 }
 
+
+EPISODE_SEED_SPACING = 1_000_000
+"""Demonstration episodes are seeded below this; evaluation episodes start at ``EVAL_SEED_OFFSET``."""
 
 TEST_PREFIX = "test-"
 """The evaluation environment of a named test law ``name`` is ``test-<name>``."""
@@ -125,6 +131,7 @@ class ControlSuite:
     n_spurious: int = 3
     include_id: bool = True
     stride: int = 1
+    family: ClassVar[str] = "control"
     protocol: str = "paper"
     test_factors: str = "uniform"
     """``eigenvectors`` with the paper protocol changes only the test factors (the id stays 2);
@@ -212,8 +219,16 @@ class ControlSuite:
     @property
     def env_names(self) -> tuple[str, ...]:
         """Every evaluation environment: the training ones, ``test``, then ``test-<law>`` per law."""
-        laws = tuple(TEST_PREFIX + law.name for law in self.test_laws)
-        return (*(f"train{i}" for i in range(len(self.train_factors))), "test", *laws)
+        return (*self.train_env_names, *self.test_env_names)
+
+    @property
+    def train_env_names(self) -> tuple[str, ...]:
+        return tuple(f"train{i}" for i in range(len(self.train_factors)))
+
+    @property
+    def test_env_names(self) -> tuple[str, ...]:
+        """``test`` (the paper's law), then ``test-<law>`` for each named law."""
+        return ("test", *(TEST_PREFIX + law.name for law in self.test_laws))
 
     def _features(self, name: str, factors: np.ndarray, id_value: float) -> SpuriousFeatures:
         return SpuriousFeatures(
@@ -277,6 +292,67 @@ class ControlSuite:
             self.task.expert_return - self.task.random_return
         )
 
+    def demonstrations(self, n_traj: int, seed: int, expert: ActFn | None = None) -> Transitions:
+        """``n_traj`` expert trajectories from each training environment (the shipped expert's, or
+        ``expert``'s).
+
+        The expert acts on the raw state; each training environment records its own observation of
+        it (spurious features, noise, identifier). Transitions are ``(x_t, a_t, x_{t+stride})``, with
+        the reward collected over those ``stride`` steps and whether the episode ended there by
+        termination or by the time limit (truncation). The same seed gives the same transitions:
+        episode seeds and observation noise come from ``SeedSequence([seed, env])``."""
+        act = expert if expert is not None else load_expert(self.name).act
+        envs = self.train_envs()
+        parts = []
+        for index, env in enumerate(envs):
+            sequence = np.random.SeedSequence([seed, index])
+            episode_seed, noise_seed = sequence.generate_state(2)
+            trajectories = record_episodes(self.gym_id, act, n_traj, int(episode_seed % EPISODE_SEED_SPACING))
+            rng = np.random.default_rng(noise_seed)
+            parts.append(self._transitions(trajectories, env, index, rng))
+        return Transitions.concatenate(parts)
+
+    def _transitions(
+        self, trajectories: list[Trajectory], env: SpuriousFeatures, env_index: int, rng: np.random.Generator
+    ) -> Transitions:
+        """One training environment's trajectories as transitions ``x_t -> x_{t+stride}``."""
+        stride = self.stride
+        columns: dict[str, list[np.ndarray]] = {
+            k: []
+            for k in ("obs", "actions", "next_obs", "terminated", "truncated", "rewards", "t", "episode")
+        }
+        for episode, trajectory in enumerate(trajectories):
+            observations = env.observe(trajectory.states, rng)
+            length = trajectory.length
+            if self.protocol == "official":
+                # Official buffer: every stride-th step of range(T - stride - 1); never a terminal.
+                starts = np.arange(0, max(length - stride - 1, 0), self.subsample)
+            else:
+                starts = np.arange(0, max(length - stride + 1, 0))
+            ends = starts + stride
+            columns["obs"].append(observations[starts])
+            columns["actions"].append(trajectory.actions[starts])
+            columns["next_obs"].append(observations[ends])
+            columns["terminated"].append((ends == length) & trajectory.terminated)
+            columns["truncated"].append((ends == length) & trajectory.truncated)
+            columns["rewards"].append(_stride_rewards(trajectory.rewards, starts, stride))
+            columns["t"].append(starts)
+            columns["episode"].append(np.full(len(starts), episode))
+        n = sum(len(a) for a in columns["actions"])
+        return Transitions(
+            obs=np.concatenate(columns["obs"]),
+            actions=np.concatenate(columns["actions"]),
+            next_obs=np.concatenate(columns["next_obs"]),
+            terminated=np.concatenate(columns["terminated"]),
+            truncated=np.concatenate(columns["truncated"]),
+            rewards=np.concatenate(columns["rewards"]),
+            env_ids=np.full(n, env_index),
+            episode_ids=np.concatenate(columns["episode"]),
+            timesteps=np.concatenate(columns["t"]),
+            env_names=self.train_env_names,
+            n_actions=self.n_actions,
+        )
+
     def to_json(self) -> dict:
         return {
             "name": self.name,
@@ -303,6 +379,13 @@ class ControlSuite:
             "columns": (self.columns, "all"),
         }
         return {name: value for name, (value, default) in options.items() if value != default}
+
+
+def _stride_rewards(rewards: np.ndarray, starts: np.ndarray, stride: int) -> np.ndarray:
+    """The reward summed over steps ``start .. start + stride - 1`` for each start (exact for stride 1)."""
+    if len(starts) == 0:  # an episode shorter than the stride: no window, no transition
+        return np.zeros(0)
+    return np.lib.stride_tricks.sliding_window_view(rewards, stride).sum(axis=1)[starts]
 
 
 def get_suite(

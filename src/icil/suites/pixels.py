@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from icil.data.frames import FRAME_SHAPE, STACK
+from icil.data.frames import FRAME_SHAPE, STACK, FrameTransitions
 from icil.envs.rotated import AtariSettings
 from icil.errors import IcilError
+from icil.experts.atari import load_atari_expert
+from icil.suites.collect_frames import collect_frame_demonstrations
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,7 @@ class PixelSuite:
     name: str = "beamrider"
     max_steps: int | None = None
     """Games end after this many agent steps (quick grids and tests); None: whole games."""
+    family: ClassVar[str] = "pixels"
 
     def __post_init__(self) -> None:
         if self.name not in PIXEL_TASKS:
@@ -97,19 +101,47 @@ class PixelSuite:
     def train_cameras(self) -> dict[str, float]:
         return {name: degrees for name, degrees in CAMERAS.items() if name != "test"}
 
+    @property
+    def env_names(self) -> tuple[str, ...]:
+        return tuple(CAMERAS)
+
+    @property
+    def train_env_names(self) -> tuple[str, ...]:
+        return tuple(self.train_cameras)
+
+    @property
+    def test_env_names(self) -> tuple[str, ...]:
+        return ("test",)
+
+    def demonstrations(self, n_traj: int, seed: int) -> FrameTransitions:
+        """``n_traj`` games of the shipped expert through each training camera (cut at
+        ``max_steps`` where set); the same seed gives the same frames."""
+        expert = load_atari_expert(self.name)
+        return collect_frame_demonstrations(
+            expert.act,
+            self.game_settings(expert.settings),
+            self.train_cameras,
+            n_traj,
+            seed=seed,
+            n_actions=self.n_actions,
+        )
+
     def camera(self, env: str) -> float:
         """The rotation of environment ``env`` (``train0``, ``train1`` or ``test``)."""
         if env not in CAMERAS:
             raise IcilError(f"suite {self.name} has no environment '{env}'; choose {', '.join(CAMERAS)}")
         return CAMERAS[env]
 
-    def normalize(self, returns: np.ndarray | float, weights_env_steps: int | None) -> np.ndarray | float:
+    def normalize(
+        self, returns: np.ndarray | float, weights_env_steps: int | None = None
+    ) -> np.ndarray | float:
         """(R - R_random) / (R_expert - R_random), with the reference of the expert whose weights
-        were trained for ``weights_env_steps`` agent steps."""
-        expert = self.task.expert_reference(weights_env_steps)
+        were trained for ``weights_env_steps`` agent steps (None: the shipped weights' reference)."""
+        steps = self.task.expert_env_steps if weights_env_steps is None else weights_env_steps
+        expert = self.task.expert_reference(steps)
         if expert is None:
             raise IcilError(
-                f"suite {self.name}: the shipped expert (trained {weights_env_steps} steps) has no "
+                f"suite {self.name}: the expert trained {steps} steps has no "
                 f"measured reference return; measure it with icil experts evaluate {self.name} "
                 "--episodes 100 and record it in icil.suites.pixels.PIXEL_TASKS"
             )
