@@ -27,7 +27,7 @@ from icil.engine.training import fit
 from icil.envs.rollout import record_episodes
 from icil.envs.spurious import SpuriousFeatures
 from icil.evaluation.control import evaluate_policy
-from icil.experiments.suites import demonstrations
+from icil.experiments.run.suites import demonstrations
 from icil.experts import load_expert
 from icil.io import atomic_write, resolve_inside, write_csv
 from icil.methods import build_method

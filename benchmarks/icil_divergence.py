@@ -49,8 +49,8 @@ import pandas as pd
 from icil.data.transitions import Transitions
 from icil.engine.batching import sample_batch, stack_runs
 from icil.engine.training import fit
-from icil.experiments.holdout import action_scores, split_holdout
-from icil.experiments.suites import demonstrations
+from icil.experiments.run.holdout import action_scores, split_holdout
+from icil.experiments.run.suites import demonstrations
 from icil.io import atomic_write
 from icil.methods import build_method
 from icil.methods.icil import DYNAMICS_NETS, ICIL, apply_per_env, normalize_representation

@@ -36,7 +36,7 @@ import pandas as pd
 import icil  # noqa: F401  (before jax: sets the host's device count)
 from icil.engine.training import fit
 from icil.evaluation.control import evaluate_policy
-from icil.experiments.suites import demonstrations
+from icil.experiments.run.suites import demonstrations
 from icil.methods import build_method
 from icil.methods.method import DataSpec
 from icil.policy.trained import from_fit

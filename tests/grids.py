@@ -8,8 +8,8 @@ from typing import Any
 
 import pandas as pd
 
-from icil.experiments.results_schema import write_schema
-from icil.experiments.results_table import ALL_COLUMNS, SELECTION_COLUMNS
+from icil.experiments.results.results_schema import write_schema
+from icil.experiments.results.results_table import ALL_COLUMNS, SELECTION_COLUMNS
 
 
 def write_table(rows: pd.DataFrame | Sequence[dict[str, Any]], path: Path) -> Path:

@@ -117,7 +117,7 @@ def test_the_graph_counts_imports_inside_functions_relative_and_for_type_checkin
     )
     modules = {"icil", "icil.a", "icil.b", "icil.c", "icil.d"}
     assert imports_of("icil.a", source, False, modules) == {"icil.b": 3, "icil": 5, "icil.c": 5, "icil.d": 6}
-    assert "icil.experiments.grid" in GRAPH["icil.experiments.runner"]
+    assert "icil.experiments.spec.grid" in GRAPH["icil.experiments.run.runner"]
 
 
 def test_no_import_cycle_among_icils_modules():

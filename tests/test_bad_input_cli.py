@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from grids import tiny_grid_toml
-from icil.experiments.results_schema import write_schema
-from icil.experiments.results_table import ALL_COLUMNS, COLUMNS
+from icil.experiments.results.results_schema import write_schema
+from icil.experiments.results.results_table import ALL_COLUMNS, COLUMNS
 from in_process import run_icil
 
 GRID = tiny_grid_toml()

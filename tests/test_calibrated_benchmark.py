@@ -13,14 +13,14 @@ import pytest
 
 from grids import tiny_grid_toml
 from icil.errors import IcilError
-from icil.experiments import control_calibration as cc
-from icil.experiments.calibration import choice_reader
-from icil.experiments.grid import load_grid
-from icil.experiments.known import check_known
-from icil.experiments.runner import run_grid
-from icil.experiments.selection import search_cell
-from icil.experiments.suites import ControlExperiment, demonstrations
-from icil.experiments.variant_rule import Variant
+from icil.experiments.run import control_calibration as cc
+from icil.experiments.run.calibration import choice_reader
+from icil.experiments.run.runner import run_grid
+from icil.experiments.run.selection import search_cell
+from icil.experiments.run.suites import ControlExperiment, demonstrations
+from icil.experiments.spec.grid import load_grid
+from icil.experiments.spec.known import check_known
+from icil.experiments.spec.variant_rule import Variant
 from icil.suites.control import ControlSuite, TestLaw, get_suite, suite_from_json
 
 LAWS = (

@@ -4,9 +4,9 @@ import pandas as pd
 
 from icil.data.store import load_dataset
 from icil.envs.sepsis_mdp import COVARIATE_NAMES
-from icil.experiments.figures import report_directory
-from icil.experiments.grid import load_grid
-from icil.experiments.runner import run_grid
+from icil.experiments.report.figures import report_directory
+from icil.experiments.run.runner import run_grid
+from icil.experiments.spec.grid import load_grid
 from icil.suites.clinical import get_clinical_suite
 from in_process import run_icil
 

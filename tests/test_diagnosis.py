@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from icil.errors import IcilError
-from icil.experiments.diagnosis import (
+from icil.experiments.run.diagnosis import (
     VARIANTS,
     DiagnosisSettings,
     run_diagnosis,

@@ -9,10 +9,9 @@ import pytest
 from icil.engine.training import fit
 from icil.errors import IcilError
 from icil.evaluation.metrics import INTERVAL_NAMES, action_matching
-from icil.experiments import table2
-from icil.experiments.grid import load_grid
-from icil.experiments.results_table import ALL_COLUMNS
-from icil.experiments.suites import (
+from icil.experiments.results.results_table import ALL_COLUMNS
+from icil.experiments.run import table2
+from icil.experiments.run.suites import (
     ClinicalExperiment,
     ControlExperiment,
     ExperimentSuite,
@@ -20,6 +19,7 @@ from icil.experiments.suites import (
     experiment_suite,
     suite_kind,
 )
+from icil.experiments.spec.grid import load_grid
 from icil.methods import build_method
 from icil.methods.method import DataSpec
 from icil.policy.trained import from_fit

@@ -13,12 +13,12 @@ import pandas as pd
 import pytest
 
 from grids import tiny_grid_toml, write_table
-from icil.experiments.figures import report_directory
-from icil.experiments.grid import load_grid
-from icil.experiments.results_table import COLUMNS, ResultsTable, read_results
-from icil.experiments.runner import run_grid
-from icil.experiments.sweep_state import partial_folder, saved_configs, sweep_plan
-from icil.experiments.trained_configs import FIT_FILE, config_folder
+from icil.experiments.report.figures import report_directory
+from icil.experiments.results.results_table import COLUMNS, ResultsTable, read_results
+from icil.experiments.run.runner import run_grid
+from icil.experiments.run.sweep_state import partial_folder, saved_configs, sweep_plan
+from icil.experiments.run.trained_configs import FIT_FILE, config_folder
+from icil.experiments.spec.grid import load_grid
 from in_process import run_icil
 
 TINY_GRID = tiny_grid_toml(n_traj=[1, 2], runs=2, episodes=3, eval_envs=["train0", "test"])

@@ -16,11 +16,11 @@ import pytest
 from matplotlib.collections import PolyCollection
 from matplotlib.colors import to_hex
 
-from icil.experiments import statistics
-from icil.experiments.curve_figures import curve_figure, learning_curves
-from icil.experiments.plotting import Layout, robust_limits
-from icil.experiments.results_table import read_results
-from icil.experiments.return_figures import returns_figure
+from icil.experiments.report import statistics
+from icil.experiments.report.curve_figures import curve_figure, learning_curves
+from icil.experiments.report.plotting import Layout, robust_limits
+from icil.experiments.report.return_figures import returns_figure
+from icil.experiments.results.results_table import read_results
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 CALIBRATED = RESULTS / "calibrated" / "cartpole"

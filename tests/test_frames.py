@@ -311,10 +311,10 @@ class VectorOnlyBC(BC):
 
 
 def test_a_beamrider_grid_trains_on_the_experts_games_and_scores_the_cameras(tmp_path, monkeypatch):
-    from icil.experiments.figures import report_directory
-    from icil.experiments.grid import load_grid
-    from icil.experiments.known import check_known
-    from icil.experiments.runner import run_grid
+    from icil.experiments.report.figures import report_directory
+    from icil.experiments.run.runner import run_grid
+    from icil.experiments.spec.grid import load_grid
+    from icil.experiments.spec.known import check_known
     from icil.suites.pixels import PIXEL_TASKS
 
     grid_file = tmp_path / "grid.toml"
@@ -358,7 +358,7 @@ def test_returns_are_normalized_only_by_the_reference_of_the_same_weights():
 
 
 def test_a_beamrider_cell_goes_stale_when_the_shipped_weights_change(tmp_path, monkeypatch):
-    from icil.experiments.grid import load_grid
+    from icil.experiments.spec.grid import load_grid
     from icil.experts import atari
     from icil.experts.atari import CNNShape, init_params, save_atari_expert
 

@@ -17,14 +17,14 @@ import pytest
 from grids import tiny_grid_toml
 from icil.data.store import load_dataset, save_dataset
 from icil.errors import LOG_DIR_VARIABLE, IcilError, user_message
-from icil.experiments import runner
-from icil.experiments.figures import report_directory
-from icil.experiments.grid import load_grid
-from icil.experiments.results_schema import write_schema
-from icil.experiments.results_table import COLUMNS, ResultsTable, read_results
-from icil.experiments.runner import cell_columns, run_grid
-from icil.experiments.sweep_files import ERRORS_LOG
-from icil.experiments.sweep_state import sweep_plan, table_path
+from icil.experiments.report.figures import report_directory
+from icil.experiments.results.results_schema import write_schema
+from icil.experiments.results.results_table import COLUMNS, ResultsTable, read_results
+from icil.experiments.run import runner
+from icil.experiments.run.runner import cell_columns, run_grid
+from icil.experiments.run.sweep_files import ERRORS_LOG
+from icil.experiments.run.sweep_state import sweep_plan, table_path
+from icil.experiments.spec.grid import load_grid
 from icil.io import staged_output
 from icil.suites.control import get_suite
 from in_process import run_icil
@@ -311,7 +311,7 @@ def test_a_failed_cell_records_one_line_and_its_traceback_beside_the_table(tmp_p
     (path,) = run_grid(_grid(tmp_path), tmp_path / "out")
     frame = pd.read_csv(path, keep_default_na=False)
     (error,) = frame["error"]
-    assert error == "ValueError: bad shapes in icil/experiments/runner.py:12 second line"
+    assert error == "ValueError: bad shapes in icil/experiments/run/runner.py:12 second line"
     log = (path.parent / ERRORS_LOG).read_text()
     assert "Traceback (most recent call last)" in log and "broken" in log and "bc N=1" in log
     report_directory(tmp_path / "out")
@@ -392,20 +392,20 @@ def test_a_grid_file_of_the_wrong_form_names_the_field(text, expected, tmp_path,
 
 
 def test_an_unexpected_error_is_one_line_and_its_traceback_goes_to_a_log(tmp_path, capsys, monkeypatch):
-    import icil.experiments.figures
+    import icil.experiments.report.figures
 
-    source = Path(icil.experiments.figures.__file__).resolve()
+    source = Path(icil.experiments.report.figures.__file__).resolve()
 
     def crash(directory):
         raise TypeError(f"unsupported operand in {source}")
 
-    monkeypatch.setattr(icil.experiments.figures, "report_directory", crash)
+    monkeypatch.setattr(icil.experiments.report.figures, "report_directory", crash)
     monkeypatch.setenv(LOG_DIR_VARIABLE, str(tmp_path / "logs"))
     (tmp_path / "res").mkdir()
     done = run_icil(capsys, "report", str(tmp_path / "res"))
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 1 and len(lines) == 1, done.stderr
-    assert lines[0].startswith("error: TypeError: unsupported operand in icil/experiments/figures.py")
+    assert lines[0].startswith("error: TypeError: unsupported operand in icil/experiments/report/figures.py")
     assert str(source) not in done.stderr and "Traceback" not in done.stderr
     (log,) = (tmp_path / "logs").iterdir()
     assert str(log) in lines[0] and "Traceback (most recent call last)" in log.read_text()
@@ -413,12 +413,12 @@ def test_an_unexpected_error_is_one_line_and_its_traceback_goes_to_a_log(tmp_pat
 
 
 def test_a_memory_error_is_one_line(tmp_path, capsys, monkeypatch):
-    import icil.experiments.figures
+    import icil.experiments.report.figures
 
     def exhausted(directory):
         raise MemoryError
 
-    monkeypatch.setattr(icil.experiments.figures, "report_directory", exhausted)
+    monkeypatch.setattr(icil.experiments.report.figures, "report_directory", exhausted)
     monkeypatch.setenv(LOG_DIR_VARIABLE, str(tmp_path / "logs"))
     done = run_icil(capsys, "report", str(tmp_path))
     assert done.returncode == 1 and done.stderr.startswith("error: out of memory (MemoryError)"), done.stderr

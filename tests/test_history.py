@@ -21,10 +21,10 @@ from icil.cli import app
 from icil.data.store import load_dataset
 from icil.engine.training import fit
 from icil.errors import IcilError
-from icil.experiments.curves import CurveRecorder, history_frame
-from icil.experiments.figures import report_directory
-from icil.experiments.grid import load_grid
-from icil.experiments.runner import run_grid
+from icil.experiments.report.curves import CurveRecorder, history_frame
+from icil.experiments.report.figures import report_directory
+from icil.experiments.run.runner import run_grid
+from icil.experiments.spec.grid import load_grid
 from icil.methods import build_method
 from icil.methods.method import DataSpec
 from icil.suites.collect import collect_to_dir

@@ -16,8 +16,8 @@ import pytest
 
 from icil.engine.batching import sample_batch, stack_runs
 from icil.errors import IcilError
-from icil.experiments.calibration import choice_reader
-from icil.experiments.grid import load_grid
+from icil.experiments.run.calibration import choice_reader
+from icil.experiments.spec.grid import load_grid
 from icil.methods import build_method
 from icil.methods.icil import (
     DYNAMICS_NETS,

@@ -22,12 +22,12 @@ from icil.engine.training import fit
 from icil.errors import IcilError
 from icil.evaluation.control import action_match_table
 from icil.evaluation.metrics import INTERVAL_NAMES, METRIC_NAMES, action_matching, bootstrap_ci
-from icil.experiments import table2
-from icil.experiments.figures import report_directory
-from icil.experiments.results_migration import migrate_results
-from icil.experiments.results_schema import SCHEMA_FILE
-from icil.experiments.results_table import ResultsTable
-from icil.experiments.suites import clinical_rows
+from icil.experiments.report.figures import report_directory
+from icil.experiments.results.results_migration import migrate_results
+from icil.experiments.results.results_schema import SCHEMA_FILE
+from icil.experiments.results.results_table import ResultsTable
+from icil.experiments.run import table2
+from icil.experiments.run.suites import clinical_rows
 from icil.methods import build_method
 from icil.methods.method import DataSpec
 from icil.policy.trained import from_fit

@@ -18,7 +18,7 @@ from icil.envs.box2d import BOX2D_INSTALL, needs_box2d, require_box2d
 from icil.envs.pool import EnvBank
 from icil.envs.rollout import record_episodes
 from icil.errors import IcilError
-from icil.experiments.grid import EXPERIMENTS
+from icil.experiments.spec.grid import EXPERIMENTS
 from icil.methods import METHODS
 from icil.suites.control import TASKS
 from icil.suites.suite import SUITE_FAMILIES

@@ -19,9 +19,9 @@ import pytest
 
 from grids import tiny_grid_toml
 from icil.errors import IcilError
-from icil.experiments.grid import load_grid
-from icil.experiments.results_table import ResultsTable
-from icil.experiments.runner import run_grid
+from icil.experiments.results.results_table import ResultsTable
+from icil.experiments.run.runner import run_grid
+from icil.experiments.spec.grid import load_grid
 from icil.io import atomic_write, check_name, output_lock, resolve_inside, staging_directory
 from in_process import run_icil_process
 
@@ -54,7 +54,7 @@ def test_two_processes_appending_to_one_table_keep_every_row(tmp_path):
     writer = f"""
         import sys, time
         from pathlib import Path
-        from icil.experiments.results_table import ResultsTable
+        from icil.experiments.results.results_table import ResultsTable
         name = sys.argv[1]
         table = ResultsTable(Path({str(path)!r}))  # loaded before the other writer's rows exist
         Path({str(tmp_path)!r}, "ready-" + name).touch()

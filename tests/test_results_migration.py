@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 
 from icil.errors import IcilError
-from icil.experiments.grid import load_grid
-from icil.experiments.results_migration import migrate_results, schema1_hashes
-from icil.experiments.results_schema import RESULTS_SCHEMA_VERSION, SCHEMA_FILE, schema_version
-from icil.experiments.results_table import ALL_COLUMNS, ResultsTable, read_results
-from icil.experiments.sweep_state import sweep_plan
+from icil.experiments.results.results_migration import migrate_results, schema1_hashes
+from icil.experiments.results.results_schema import RESULTS_SCHEMA_VERSION, SCHEMA_FILE, schema_version
+from icil.experiments.results.results_table import ALL_COLUMNS, ResultsTable, read_results
+from icil.experiments.run.sweep_state import sweep_plan
+from icil.experiments.spec.grid import load_grid
 from in_process import run_icil
 
 SCHEMA1 = Path(__file__).parent / "data" / "schema1"
@@ -161,7 +161,7 @@ def test_either_the_built_in_grids_or_the_records_beside_a_table_name_its_cells(
 ):
     """A cell of a grid run with other options than the built-in one (``--episodes 100``) is known
     by its record in configs.json and curves/; a table without records, by the built-in grids."""
-    from icil.experiments import results_migration
+    from icil.experiments.results import results_migration
 
     monkeypatch.setattr(results_migration, source, lambda *args: {})
     root = tmp_path / "results"
@@ -186,7 +186,7 @@ def test_a_schema1_config_with_icils_removed_grad_clip_norm_off_maps_to_todays_c
     """The calibrated CartPole ICIL cell at N = 20 was trained while ICIL had ``grad_clip_norm``
     (off, 0.0) and not yet ``rep_norm`` or ``dyn_learning_rate``: its recorded hash is one of the
     cell's schema-1 hashes, so the migration keeps its 30 runs."""
-    from icil.experiments.results_migration import _recorded_cell
+    from icil.experiments.results.results_migration import _recorded_cell
 
     laws = [[["name", "inside"], ["uniform", [1.0, 2.0]]], [["name", "beyond"], ["uniform", [2.0, 4.0]]]]
     laws.append([["fixed", -1.0], ["name", "flip"]])

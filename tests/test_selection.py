@@ -19,18 +19,18 @@ import pytest
 
 from grids import tiny_grid_toml
 from icil.errors import IcilError
-from icil.experiments import selection
-from icil.experiments.figures import report_directory
-from icil.experiments.grid import load_grid
-from icil.experiments.holdout import pick, split_holdout
-from icil.experiments.known import check_known
-from icil.experiments.results_migration import migrate_results
-from icil.experiments.results_table import ALL_COLUMNS, COLUMNS, KEY_COLUMNS, read_results
-from icil.experiments.runner import run_grid
-from icil.experiments.selection import fit_search, search_cell
-from icil.experiments.suites import demonstrations
-from icil.experiments.sweep_files import SUPERSEDED_SEARCH_FILE, record_search
-from icil.experiments.trained_configs import FIT_FILE
+from icil.experiments.report.figures import report_directory
+from icil.experiments.results.results_migration import migrate_results
+from icil.experiments.results.results_table import ALL_COLUMNS, COLUMNS, KEY_COLUMNS, read_results
+from icil.experiments.run import selection
+from icil.experiments.run.holdout import pick, split_holdout
+from icil.experiments.run.runner import run_grid
+from icil.experiments.run.selection import fit_search, search_cell
+from icil.experiments.run.suites import demonstrations
+from icil.experiments.run.sweep_files import SUPERSEDED_SEARCH_FILE, record_search
+from icil.experiments.run.trained_configs import FIT_FILE
+from icil.experiments.spec.grid import load_grid
+from icil.experiments.spec.known import check_known
 from icil.methods import METHODS, get_method
 from icil.suites.control import ControlSuite, get_suite
 
@@ -123,7 +123,7 @@ def test_config_zero_is_the_paper_default_and_the_search_is_reproducible_and_in_
 
 
 def test_the_search_is_the_same_in_another_process_with_another_string_hash_seed():
-    script = "from icil.experiments.grid import load_grid; print(load_grid('figure3-selected').selection.configs('icil'))"
+    script = "from icil.experiments.spec.grid import load_grid; print(load_grid('figure3-selected').selection.configs('icil'))"
     env = {**os.environ, "PYTHONHASHSEED": "12345"}
     printed = subprocess.run(
         [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True

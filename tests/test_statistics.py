@@ -9,10 +9,9 @@ import pytest
 import scipy.stats
 from rliable import metrics
 
-from icil.experiments import statistics
-from icil.experiments.figures import report_directory
-from icil.experiments.results_schema import write_schema
-from icil.experiments.statistics import (
+from icil.experiments.report import statistics
+from icil.experiments.report.figures import report_directory
+from icil.experiments.report.statistics import (
     as_tasks,
     improvement_interval,
     interval_estimate,
@@ -21,6 +20,7 @@ from icil.experiments.statistics import (
     probability_of_improvement,
     stratified_resamples,
 )
+from icil.experiments.results.results_schema import write_schema
 
 RESULTS = Path(__file__).parents[1] / "results"
 

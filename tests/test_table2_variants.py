@@ -13,15 +13,15 @@ import pytest
 
 from icil.envs.sepsis_mdp import N_COVARIATES
 from icil.errors import IcilError
-from icil.experiments import calibration
-from icil.experiments.calibration import choice_reader, read_choice, write_calibration
-from icil.experiments.grid import load_grid
-from icil.experiments.holdout import split_holdout
-from icil.experiments.known import check_known
-from icil.experiments.runner import run_cell, run_grid
-from icil.experiments.suites import experiment_suite
-from icil.experiments.sweep_state import table_path
-from icil.experiments.variant_rule import RULE, RULE_V1, choose_variant
+from icil.experiments.run import calibration
+from icil.experiments.run.calibration import choice_reader, read_choice, write_calibration
+from icil.experiments.run.holdout import split_holdout
+from icil.experiments.run.runner import run_cell, run_grid
+from icil.experiments.run.suites import experiment_suite
+from icil.experiments.run.sweep_state import table_path
+from icil.experiments.spec.grid import load_grid
+from icil.experiments.spec.known import check_known
+from icil.experiments.spec.variant_rule import RULE, RULE_V1, choose_variant
 from icil.suites.clinical import SPURIOUS_MECHANISMS, clinical_suite_from_json, get_clinical_suite
 
 N_PATIENTS = 150

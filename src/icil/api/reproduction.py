@@ -11,8 +11,8 @@ from icil.runtime.backend import use_all_cores
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from icil.experiments.runner import CellHook
-    from icil.experiments.sweep import Sweep, SweepOutputs
+    from icil.experiments.run.runner import CellHook
+    from icil.experiments.run.sweep import Sweep, SweepOutputs
 
 
 def prepare_sweep(
@@ -57,12 +57,12 @@ def prepare_sweep(
             ``ablations``, ``runs``, ``steps``, ``episodes``, ``eval_envs``.
 
     Returns:
-        The sweep (``icil.experiments.sweep.Sweep``).
+        The sweep (``icil.experiments.run.sweep.Sweep``).
     """
-    from icil.experiments.calibration import choice_reader
-    from icil.experiments.grid import load_grid
-    from icil.experiments.known import check_known
-    from icil.experiments.sweep import Sweep, check_sweep_options
+    from icil.experiments.run.calibration import choice_reader
+    from icil.experiments.run.sweep import Sweep, check_sweep_options
+    from icil.experiments.spec.grid import load_grid
+    from icil.experiments.spec.known import check_known
 
     out = Path(out)
     check_sweep_options(out, jobs, backend, n_configs)

@@ -60,7 +60,7 @@ def train(
         The policy of every run, with its provenance in ``info`` (data, suite, seconds, holdout).
     """
     use_all_cores()
-    from icil.experiments.curves import split_for_training
+    from icil.experiments.report.curves import split_for_training
     from icil.methods import build_method, get_method
     from icil.methods.method import DataSpec
     from icil.policy.trained import from_fit
@@ -138,7 +138,7 @@ def _fit(
     where given, checkpointed in ``out/training`` where ``out`` is given."""
     from icil.engine.checkpoint import TrainingCheckpoint
     from icil.engine.progress import fit_with_progress
-    from icil.experiments.curves import CurveRecorder
+    from icil.experiments.report.curves import CurveRecorder
 
     console = quiet() if console is None else console
     checkpoint = None
@@ -172,7 +172,7 @@ def _save_training(policy: Policy, history: list[dict[str, Any]], out: Path) -> 
     """The policy and its curves, written beside ``out`` and moved in once complete, policy.json
     last: ``out`` never holds half a policy; then the training's checkpoint is removed."""
     from icil.engine.checkpoint import TrainingCheckpoint
-    from icil.experiments.curves import write_history
+    from icil.experiments.report.curves import write_history
     from icil.io import staged_output
     from icil.policy.trained import CONFIG_FILE
 

@@ -15,7 +15,7 @@ from icil.cli.values import check_at_least, check_runs, int_list, str_list
 from icil.errors import IcilError
 
 if TYPE_CHECKING:
-    from icil.experiments.grid import Grid
+    from icil.experiments.spec.grid import Grid
 
 
 def reproduce(
@@ -80,7 +80,7 @@ def reproduce(
 ) -> None:
     """Run one of the paper's experiments (resumable), then draw its figures and report."""
     from icil.engine.progress import sweep_progress
-    from icil.experiments.sweep import check_sweep_options
+    from icil.experiments.run.sweep import check_sweep_options
     from icil.io import output_lock
 
     check_sweep_options(out, jobs, backend, n_configs)
@@ -138,7 +138,7 @@ def _describe_sweep(grid: Grid, out: Path) -> None:
 
 def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> None:
     """What is already in the sweep's tables and what the rest may take (each cell, with ``plan``)."""
-    from icil.experiments.sweep_state import saved_configs, saved_training, sweep_plan
+    from icil.experiments.run.sweep_state import saved_configs, saved_training, sweep_plan
 
     pending = sweep_plan(grid, out, retry_failed)
     if plan:
@@ -165,7 +165,7 @@ def _describe_pending(grid: Grid, out: Path, retry_failed: bool, plan: bool) -> 
 
 def report(directory: Annotated[Path, typer.Argument(help="a folder holding results.csv files")]) -> None:
     """Redraw the figures and report.md of every results.csv under DIRECTORY."""
-    from icil.experiments.figures import report_directory
+    from icil.experiments.report.figures import report_directory
 
     if not directory.is_dir():
         raise IcilError(f"{directory}: not a directory (give the folder that holds results.csv files)")
@@ -189,7 +189,7 @@ def diagnose(
     """The decomposition report: BC, EDM, ICIL and official-code ICIL with and without the identifier,
     with the paper's and the official test factors; says per suite whether methods can be told apart."""
     from icil.engine.progress import sweep_progress
-    from icil.experiments.diagnosis import METHODS, SUITES, DiagnosisSettings, run_diagnosis
+    from icil.experiments.run.diagnosis import METHODS, SUITES, DiagnosisSettings, run_diagnosis
 
     for value, flag in ((n_traj, "--n-traj"), (runs, "--runs"), (steps, "--steps"), (episodes, "--episodes")):
         check_at_least(value, flag)

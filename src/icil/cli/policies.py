@@ -38,7 +38,7 @@ def train(
     """Train a method on a dataset, all seeds together, and save the policy and its training
     curves (history.csv: one row per chunk of updates and run). The training is checkpointed in
     OUT/training every 10 minutes: run the same command again to resume a stopped one."""
-    from icil.experiments.curves import HISTORY_FILE
+    from icil.experiments.report.curves import HISTORY_FILE
 
     check_training_output(out, tensorboard)
     run_seeds = parse_seeds(seeds)

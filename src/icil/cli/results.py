@@ -16,8 +16,8 @@ def migrate(
 ) -> None:
     """Migrate the results folders under DIRECTORY to this icil's results schema (once; a migrated
     folder is left as it is): config hashes, every column, schema.json. No number changes."""
-    from icil.experiments.results_migration import migrate_results
-    from icil.experiments.results_schema import RESULTS_SCHEMA_VERSION
+    from icil.experiments.results.results_migration import migrate_results
+    from icil.experiments.results.results_schema import RESULTS_SCHEMA_VERSION
 
     reports = migrate_results(directory, write=not dry_run)
     for report in reports:

@@ -1,0 +1,1 @@
+"""The results tables: their columns, their schema version and the one-off migration of older folders."""
