@@ -116,3 +116,13 @@ def test_returns_are_refused_where_a_suite_has_none_and_an_unknown_environment_b
         evaluate_returns(trained_bc_policy, clinical, clinical.env_names, episodes=1)
     with pytest.raises(IcilError, match="suite cartpole has no environment 'train7'; choose train0"):
         evaluate_returns(trained_bc_policy, make_suite("cartpole"), ["test", "train7"], episodes=1)
+
+
+def test_collecting_names_where_a_clinical_suites_data_come_from(tmp_path):
+    import icil
+
+    with pytest.raises(IcilError, match=r"suite icu-hospitals has no expert to record: .*cohorts\(seed\)"):
+        icil.collect("icu-hospitals", 5, n_spurious=3, out=tmp_path / "data")
+    with pytest.raises(IcilError, match="has no expert to record"):
+        icil.collect(make_suite("icu-hospitals", n_patients=5), 5)
+    assert not (tmp_path / "data").exists()  # refused before anything is written

@@ -22,7 +22,6 @@ if TYPE_CHECKING:
 
 IN_MEMORY = Path("<memory>")
 """``Dataset.path`` of demonstrations collected without ``out`` (as ``Transitions.source``)."""
-PIXEL_SUITES = ("beamrider",)
 
 
 def collect(
@@ -85,19 +84,17 @@ def collect(
 
 def _collection_suite(suite: str | Suite, options: Mapping[str, Any]) -> Suite:
     """The suite object of ``suite``; options only go with a suite's name."""
-    from icil.suites.suite import make_suite
+    from icil.suites.suite import make_suite, suite_family
 
-    if not isinstance(suite, str):
-        if options:
-            raise IcilError(f"suite options ({', '.join(options)}) go with a suite name, not a suite object")
-        return suite
-    chosen = make_suite(suite, **options)
-    if chosen.family == "clinical":
+    if not isinstance(suite, str) and options:
+        raise IcilError(f"suite options ({', '.join(options)}) go with a suite name, not a suite object")
+    name = suite if isinstance(suite, str) else suite.name
+    if suite_family(name) == "clinical":
         raise IcilError(
-            f"suite {suite} has no expert to record: its cohorts come from "
-            f"icil.suites.suite.make_suite('{suite}').cohorts(seed), and its grids from icil reproduce table2"
+            f"suite {name} has no expert to record: its cohorts come from "
+            f"icil.suites.suite.make_suite('{name}').cohorts(seed), and its grids from icil reproduce table2"
         )
-    return chosen
+    return make_suite(suite, **options) if isinstance(suite, str) else suite
 
 
 def _record_games(

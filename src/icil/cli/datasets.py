@@ -10,11 +10,11 @@ import typer
 
 from icil import api
 from icil.api.arguments import check_new_directory, check_seed
-from icil.api.collecting import PIXEL_SUITES
 from icil.cli.console import console
 from icil.cli.help_texts import CONTROL_SUITES
 from icil.cli.values import check_at_least, str_list
 from icil.errors import IcilError
+from icil.suites.suite import suite_family
 
 
 def collect(
@@ -93,7 +93,7 @@ def collect(
         raise IcilError("give --suite and --n-traj (or --from-table FILE for your own data)")
     check_at_least(n_traj, "--n-traj")
     check_new_directory(out)
-    if suite in PIXEL_SUITES:
+    if suite_family(suite) == "pixels":
         demos = api.collect(suite, n_traj, seed, out=out, console=console).transitions
         counts = ", ".join(f"{n}: {c}" for n, c in zip(demos.env_names, demos.env_counts(), strict=True))
         console.print(
