@@ -17,6 +17,10 @@ The last line printed is one JSON object:
     ebm_s                          seconds of the earlier phases (energy pre-training) for all seeds
                                    together, steady state; 0 for methods with one phase
     run_s_per_seed                 (ebm_s + seconds of ``full_steps`` main updates) / seeds
+    peak_gflops, fraction_of_peak  XLA's matmul and convolution GFLOP/s on every core at once, measured
+                                   after the fit (``benchmarks/machine.py --peaks``), and the main
+                                   phase's GFLOP/s as a fraction of the convolution peak (frames) or
+                                   the matmul peak (vectors); --no-peaks skips them
     gflops, flops_per_update       achieved GFLOP/s of the main phase from XLA's cost analysis
                                    (which counts a loop body once: a lower bound for updates with
                                    an inner loop, such as EDM's SGLD chain)
@@ -69,7 +73,7 @@ from icil.engine.training import fit
 from icil.methods import DataSpec, Method, build_method
 from icil.runtime.backend import use_all_cores
 from icil.runtime.compile_cache import enable_compilation_cache
-from machine import identity
+from machine import identity, xla_peaks
 
 use_all_cores()  # one XLA CPU device per core, before JAX starts
 
@@ -209,6 +213,11 @@ def main() -> None:
     parser.add_argument(
         "--no-compile-profile", action="store_true", help="skip the per-program compile times after the fit"
     )
+    parser.add_argument(
+        "--no-peaks",
+        action="store_true",
+        help="skip measuring XLA's matmul and convolution peaks after the fit",
+    )
     args = parser.parse_args()
     if args.compile_cache:
         enable_compilation_cache()
@@ -299,6 +308,14 @@ def main() -> None:
         result["compile"] = compile_profile(method, data, args.seeds, args.chunk)
         for name, times in result["compile"].items():
             print(f"{'compile':>10}: {name:>14} " + " ".join(f"{k} {v:.2f}" for k, v in times.items()))
+    if not args.no_peaks:
+        result["peak_gflops"] = xla_peaks()
+        against = "conv" if method.spec.is_frames else "matmul"
+        result["fraction_of_peak"] = round(result["gflops"] / result["peak_gflops"][against], 3)
+        print(
+            f"{'peak':>10}: main phase {result['gflops']:.1f} GFLOP/s = {result['fraction_of_peak']:.0%} of XLA's "
+            f"{against} peak on {jax.device_count()} device(s) measured now ({result['peak_gflops'][against]} GFLOP/s)"
+        )
     for name, info in per_phase.items():
         print(
             f"{name:>10}: {info['steps']} updates x {args.seeds} seeds, {info['updates_per_s'] * args.seeds:,.0f} seed-updates/s"
