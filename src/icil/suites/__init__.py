@@ -1,5 +1,6 @@
-"""The benchmark suites and their demonstrations: control (``control``: CartPole, Acrobot and
-LunarLander with spurious copies), pixels (``pixels``: BeamRider on rotated frames), clinical
-(``clinical``: ICU hospitals); collecting demonstrations (``collect``, ``collect_frames``) and the
-gymnasium ids (``registration``).
+"""The benchmark suites behind one interface (``suite``: ``Suite``, ``make_suite``,
+``suite_from_json``): control (``control``: CartPole, Acrobot and LunarLander with spurious copies),
+pixels (``pixels``: BeamRider on rotated frames), clinical (``clinical``: ICU hospitals); a control
+dataset's manifest (``collect``), recording games (``collect_frames``) and the gymnasium ids
+(``registration``).
 """
