@@ -68,6 +68,9 @@ def test_config_rejects_unknown_and_bad_fields():
     spec = DataSpec(5, 2, ("a",))
     with pytest.raises(IcilError, match="unknown config field"):
         build_method("bc", spec, {"stepz": 3})
+    with pytest.raises(IcilError, match=r"unknown config field\(s\) '\\n', stepz for BCConfig") as error:
+        build_method("bc", spec, {"stepz": 3, "\n": None})  # a stored policy's odd key: still one line
+    assert "\n" not in str(error.value)
     with pytest.raises(IcilError, match="'steps' must be at least 1"):
         build_method("bc", spec, {"steps": "0"})
     with pytest.raises(IcilError, match="unknown method"):

@@ -88,7 +88,7 @@ def test_bad_frame_transitions_name_the_field(demos):
     names = {"env_names": demos.env_names, "n_actions": 9}
     bad_index = rows["obs_frames"].copy()
     bad_index[7, 2] = len(demos.frames)
-    with pytest.raises(IcilError, match=r"'obs_frames' names frames outside .* rows 7"):
+    with pytest.raises(IcilError, match=r"'obs_frames' outside \[0, \d+\) in rows 7"):
         FrameTransitions(demos.frames, **{**rows, "obs_frames": bad_index}, **names)
     lit = demos.frames.copy()
     lit[0, 0, 0] = 1

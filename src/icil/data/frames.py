@@ -24,7 +24,17 @@ from icil.data.json_files import read_json_object
 from icil.data.manifest import MANIFEST, check_provenance
 from icil.data.npz import read_npz
 from icil.data.store import Dataset, load_dataset, write_dataset_dir
-from icil.data.transitions import EnvRows, _rows
+from icil.data.transitions import (
+    EnvRows,
+    check_env_names,
+    check_finite,
+    check_row_counts,
+    check_row_ranges,
+    checked_field,
+    checked_n_actions,
+    frozen,
+    row_limits,
+)
 from icil.errors import IcilError
 
 OBSERVATION_KIND = "frames"
@@ -75,77 +85,28 @@ class FrameTransitions(EnvRows):
             )
         if frames[0].any():
             raise IcilError(f"{self.source}: field 'frames' must start with the blank (all-zero) frame")
-        self._freeze("frames", frames)
+        object.__setattr__(self, "frames", frozen(frames, np.uint8))
         kinds = {
             **_ROW_FIELDS,
             **{k: v for k, v in _OPTIONAL_ROW_FIELDS.items() if getattr(self, k) is not None},
         }
-        for name, (dtype, ndim) in kinds.items():
-            self._freeze(name, self._row_field(name, dtype, ndim))
-        n = len(self.actions)
-        for name in kinds:
-            if len(getattr(self, name)) != n:
-                raise IcilError(
-                    f"{self.source}: field '{name}' has {len(getattr(self, name))} rows, 'actions' has {n}"
-                )
+        raw = {
+            name: checked_field(self.source, name, getattr(self, name), *kind) for name, kind in kinds.items()
+        }
+        object.__setattr__(self, "n_actions", checked_n_actions(self.source, self.n_actions))
+        check_row_counts(self.source, raw, "actions")
         for name in ("obs_frames", "next_frames"):
-            value = getattr(self, name)
-            if value.shape[1] != STACK:
+            if raw[name].shape[1] != STACK:
                 raise IcilError(
-                    f"{self.source}: field '{name}' must name {STACK} frames per row, got {value.shape}"
+                    f"{self.source}: field '{name}' must name {STACK} frames per row, got {raw[name].shape}"
                 )
-            bad = ((value < 0) | (value >= len(frames))).any(axis=1)
-            if bad.any():
-                raise IcilError(
-                    f"{self.source}: field '{name}' names frames outside [0, {len(frames)}) in rows {_rows(bad)}"
-                )
-        if (
-            not isinstance(self.n_actions, int | np.integer)
-            or isinstance(self.n_actions, bool)
-            or self.n_actions < 1
-        ):
-            raise IcilError(
-                f"{self.source}: field 'n_actions' must be a positive integer, got {self.n_actions!r}"
-            )
-        object.__setattr__(self, "n_actions", int(self.n_actions))
-        for name, high in (("actions", self.n_actions), ("env_ids", len(self.env_names))):
-            bad = (getattr(self, name) < 0) | (getattr(self, name) >= high)
-            if bad.any():
-                raise IcilError(f"{self.source}: field '{name}' outside [0, {high}) in rows {_rows(bad)}")
-        if self.rewards is not None and not np.isfinite(self.rewards).all():
-            raise IcilError(
-                f"{self.source}: field 'rewards' has non-finite values in rows {_rows(~np.isfinite(self.rewards))}"
-            )
-
-    def _row_field(self, name: str, dtype: type, ndim: int) -> np.ndarray:
-        value = np.asarray(getattr(self, name))
-        if value.ndim != ndim:
-            raise IcilError(
-                f"{self.source}: field '{name}' must have {ndim} dimension(s), got shape {value.shape}"
-            )
-        kind_ok = (
-            value.dtype == np.bool_
-            if dtype is np.bool_
-            else np.issubdtype(value.dtype, np.integer)
-            if np.issubdtype(dtype, np.integer)
-            else np.issubdtype(value.dtype, np.floating)
-        )
-        if not kind_ok:
-            raise IcilError(
-                f"{self.source}: field '{name}' must hold {np.dtype(dtype).name} values, got {value.dtype}"
-            )
-        if (
-            np.issubdtype(dtype, np.integer)
-            and len(value)
-            and (value.min() < np.iinfo(np.int32).min or value.max() > np.iinfo(np.int32).max)
-        ):
-            raise IcilError(f"{self.source}: field '{name}' has values beyond int32")
-        return value.astype(dtype)
-
-    def _freeze(self, name: str, value: np.ndarray) -> None:
-        value = np.array(value, copy=True)
-        value.setflags(write=False)
-        object.__setattr__(self, name, value)
+        check_env_names(self.source, self.env_names)
+        in_frames = {name: (0, len(frames)) for name in ("obs_frames", "next_frames")}
+        check_row_ranges(self.source, raw, {**row_limits(self.n_actions, self.env_names), **in_frames})
+        for name, (dtype, _) in kinds.items():
+            object.__setattr__(self, name, frozen(raw[name], dtype))
+        if self.rewards is not None:
+            check_finite(self.source, "rewards", self.rewards)
 
     def __len__(self) -> int:
         return len(self.actions)

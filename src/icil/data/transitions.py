@@ -89,81 +89,24 @@ class Transitions(EnvRows):
 
     def __post_init__(self) -> None:
         kinds = {**FIELDS, **{k: v for k, v in OPTIONAL_FIELDS.items() if getattr(self, k) is not None}}
-        raw = {name: self._field(name, dtype, ndim) for name, (dtype, ndim) in kinds.items()}
+        raw = {
+            name: checked_field(self.source, name, getattr(self, name), *kind) for name, kind in kinds.items()
+        }
         object.__setattr__(self, "env_names", tuple(self.env_names))
-        object.__setattr__(self, "n_actions", self._n_actions())
-        self._check_sizes(raw)
-        self._check_ranges(raw)
-        for name, (dtype, _) in kinds.items():
-            with np.errstate(over="ignore"):  # floats beyond float32 become inf, refused just below
-                value = raw[name].astype(dtype, copy=True)
-            value.setflags(write=False)
-            object.__setattr__(self, name, value)
-        for name in ("obs", "next_obs", "rewards"):
-            value = getattr(self, name)
-            if value is None:
-                continue
-            finite = np.isfinite(value)
-            bad = ~(finite.all(axis=1) if finite.ndim == 2 else finite)
-            if bad.any():
-                raise IcilError(
-                    f"{self.source}: field '{name}' has non-finite values in rows {_rows(bad)} "
-                    "(NaN, inf or beyond the float32 range)"
-                )
-
-    def _field(self, name: str, dtype: type, ndim: int) -> np.ndarray:
-        """The field as given, with its dimensions and kind of dtype checked (not yet cast)."""
-        value = np.asarray(getattr(self, name))
-        if value.ndim != ndim:
-            raise IcilError(
-                f"{self.source}: field '{name}' must have {ndim} dimension(s), got shape {value.shape}"
-            )
-        if dtype is np.bool_:
-            if value.dtype != np.bool_:
-                raise IcilError(f"{self.source}: field '{name}' must be boolean, got {value.dtype}")
-        elif np.issubdtype(dtype, np.integer):
-            if not np.issubdtype(value.dtype, np.integer):
-                raise IcilError(f"{self.source}: field '{name}' must hold integers, got {value.dtype}")
-        elif not np.issubdtype(value.dtype, np.floating):
-            raise IcilError(f"{self.source}: field '{name}' must hold floats, got {value.dtype}")
-        return value
-
-    def _n_actions(self) -> int:
-        value = self.n_actions
-        if isinstance(value, bool) or not isinstance(value, int | np.integer):
-            raise IcilError(f"{self.source}: field 'n_actions' must be an integer, got {value!r}")
-        if not 1 <= value <= _INT32.max:
-            raise IcilError(f"{self.source}: field 'n_actions' must be positive, got {value}")
-        return int(value)
-
-    def _check_sizes(self, raw: dict[str, np.ndarray]) -> None:
-        n = len(raw["obs"])
-        for name, value in raw.items():
-            if len(value) != n:
-                raise IcilError(f"{self.source}: field '{name}' has {len(value)} rows, 'obs' has {n}")
+        object.__setattr__(self, "n_actions", checked_n_actions(self.source, self.n_actions))
+        check_row_counts(self.source, raw, "obs")
         if raw["next_obs"].shape != raw["obs"].shape:
             raise IcilError(
                 f"{self.source}: field 'next_obs' has shape {raw['next_obs'].shape}, "
                 f"'obs' has {raw['obs'].shape}"
             )
-        names = self.env_names
-        if not names or len(set(names)) != len(names) or not all(isinstance(n, str) and n for n in names):
-            raise IcilError(
-                f"{self.source}: field 'env_names' must be non-empty, unique strings, got {names!r}"
-            )
-
-    def _check_ranges(self, raw: dict[str, np.ndarray]) -> None:
-        """Range checks on the values as given: a cast first would wrap 2**32 to 0."""
-        limits = {
-            "actions": (0, self.n_actions),
-            "env_ids": (0, len(self.env_names)),
-            "episode_ids": (_INT32.min, _INT32.max + 1),
-            "timesteps": (0, _INT32.max + 1),
-        }
-        for name, (low, high) in limits.items():
-            bad = (raw[name] < low) | (raw[name] >= high)
-            if bad.any():
-                raise IcilError(f"{self.source}: field '{name}' outside [{low}, {high}) in rows {_rows(bad)}")
+        check_env_names(self.source, self.env_names)
+        check_row_ranges(self.source, raw, row_limits(self.n_actions, self.env_names))
+        for name, (dtype, _) in kinds.items():
+            object.__setattr__(self, name, frozen(raw[name], dtype))
+        for name in ("obs", "next_obs", "rewards"):
+            if getattr(self, name) is not None:
+                check_finite(self.source, name, getattr(self, name))
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -212,6 +155,81 @@ class Transitions(EnvRows):
             env_names=first.env_names,
             n_actions=first.n_actions,
             source=first.source,
+        )
+
+
+def checked_field(source: str, name: str, value: object, dtype: type, ndim: int) -> np.ndarray:
+    """A row field as given, with its dimensions and kind of dtype checked (not yet cast)."""
+    value = np.asarray(value)
+    if value.ndim != ndim:
+        raise IcilError(f"{source}: field '{name}' must have {ndim} dimension(s), got shape {value.shape}")
+    if dtype is np.bool_:
+        if value.dtype != np.bool_:
+            raise IcilError(f"{source}: field '{name}' must be boolean, got {value.dtype}")
+    elif np.issubdtype(dtype, np.integer):
+        if not np.issubdtype(value.dtype, np.integer):
+            raise IcilError(f"{source}: field '{name}' must hold integers, got {value.dtype}")
+    elif not np.issubdtype(value.dtype, np.floating):
+        raise IcilError(f"{source}: field '{name}' must hold floats, got {value.dtype}")
+    return value
+
+
+def checked_n_actions(source: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise IcilError(f"{source}: field 'n_actions' must be an integer, got {value!r}")
+    if not 1 <= value <= _INT32.max:
+        raise IcilError(f"{source}: field 'n_actions' must be positive, got {value}")
+    return int(value)
+
+
+def check_row_counts(source: str, raw: dict[str, np.ndarray], reference: str) -> None:
+    n = len(raw[reference])
+    for name, value in raw.items():
+        if len(value) != n:
+            raise IcilError(f"{source}: field '{name}' has {len(value)} rows, '{reference}' has {n}")
+
+
+def check_env_names(source: str, names: tuple[str, ...]) -> None:
+    if not names or len(set(names)) != len(names) or not all(isinstance(n, str) and n for n in names):
+        raise IcilError(f"{source}: field 'env_names' must be non-empty, unique strings, got {names!r}")
+
+
+def row_limits(n_actions: int, env_names: tuple[str, ...]) -> dict[str, tuple[int, int]]:
+    """The half-open range of each integer row field every kind of transitions has."""
+    return {
+        "actions": (0, n_actions),
+        "env_ids": (0, len(env_names)),
+        "episode_ids": (_INT32.min, _INT32.max + 1),
+        "timesteps": (0, _INT32.max + 1),
+    }
+
+
+def check_row_ranges(source: str, raw: dict[str, np.ndarray], limits: dict[str, tuple[int, int]]) -> None:
+    """Range checks on the values as given: a cast first would wrap 2**32 to 0. A row of a 2-D field
+    is out of range where any of its values is."""
+    for name, (low, high) in limits.items():
+        bad = (raw[name] < low) | (raw[name] >= high)
+        if bad.ndim == 2:
+            bad = bad.any(axis=1)
+        if bad.any():
+            raise IcilError(f"{source}: field '{name}' outside [{low}, {high}) in rows {_rows(bad)}")
+
+
+def frozen(value: np.ndarray, dtype: type) -> np.ndarray:
+    """A read-only copy of ``value`` as ``dtype``."""
+    with np.errstate(over="ignore"):  # floats beyond float32 become inf, refused by check_finite
+        value = value.astype(dtype, copy=True)
+    value.setflags(write=False)
+    return value
+
+
+def check_finite(source: str, name: str, value: np.ndarray) -> None:
+    finite = np.isfinite(value)
+    bad = ~(finite.all(axis=1) if finite.ndim == 2 else finite)
+    if bad.any():
+        raise IcilError(
+            f"{source}: field '{name}' has non-finite values in rows {_rows(bad)} "
+            "(NaN, inf or beyond the float32 range)"
         )
 
 

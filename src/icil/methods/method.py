@@ -63,13 +63,18 @@ class MethodConfig:
         unknown = sorted(set(values) - set(known))
         if unknown:
             raise IcilError(
-                f"unknown config field(s) {', '.join(unknown)} for {cls.__name__}; "
+                f"unknown config field(s) {', '.join(_printable(name) for name in unknown)} for {cls.__name__}; "
                 f"known fields: {', '.join(sorted(known))}"
             )
         return cls(**{name: _coerce(known[name], value) for name, value in values.items()})
 
     def replace(self, **changes: Any) -> Self:
         return self.from_dict({**self.to_dict(), **changes})
+
+
+def _printable(name: str) -> str:
+    """A field name as a one-line message shows it: quoted where it holds a space or a control character."""
+    return name if name.isidentifier() else repr(name)
 
 
 def _jsonable(value: Any) -> Any:
