@@ -85,7 +85,8 @@ class FrameTransitions(EnvRows):
             )
         if frames[0].any():
             raise IcilError(f"{self.source}: field 'frames' must start with the blank (all-zero) frame")
-        object.__setattr__(self, "frames", frozen(frames, np.uint8))
+        if frames.flags.writeable or frames.base is not None:  # else: already a frozen copy (select, for_env)
+            object.__setattr__(self, "frames", frozen(frames, np.uint8))
         kinds = {
             **_ROW_FIELDS,
             **{k: v for k, v in _OPTIONAL_ROW_FIELDS.items() if getattr(self, k) is not None},
